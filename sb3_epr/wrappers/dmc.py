@@ -155,6 +155,9 @@ def make_dmc_env(
         env = MaskLastDimsWrapper(env, POMDP_NUM_MASKED)
     if sparse_threshold is not None:
         env = TransformReward(env, functools.partial(sparsify_reward, threshold=float(sparse_threshold)))
+    else:
+        # Shimmy returns an int 0 when dm_control's reward is None/0
+        env = TransformReward(env, float)
     return env
 
 
