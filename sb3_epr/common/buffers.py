@@ -1,0 +1,326 @@
+"""
+Replay buffers that return history windows.
+
+Each environment step is stored exactly once. The window
+``x_t = (o_{t-L+1}, a_{t-L+1}, ..., a_{t-1}, o_t)`` of the paper is gathered at sample time with one
+vectorised ``(batch, L)`` index array, so the memory of the buffer does not depend on ``history_length`` (L).
+
+Steps that lie before the start of the episode of ``o_t`` (or that were already overwritten by the ring
+buffer's write head) are zero-padded and flagged ``False`` in the window's mask.
+"""
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.preprocessing import get_action_dim, get_obs_shape
+from stable_baselines3.common.type_aliases import TensorDict
+from stable_baselines3.common.vec_env import VecNormalize
+
+ObsArrays = dict[str, np.ndarray]
+# Key under which a non-Dict observation is stored
+_BOX_KEY = "obs"
+# Episode step counters saturate here (only comparisons with k < L are needed)
+_MAX_EPISODE_STEP = np.iinfo(np.uint16).max
+
+
+class HistoryReplayBufferSamples(NamedTuple):
+    """
+    A batch of transitions ``(x_t, a_t, r_t, x_{t+1}, done_t)`` with history windows.
+
+    :param observations: the observations of x_t, shape ``(B, L, *obs_shape)`` (a dict of such for Dict spaces)
+    :param history_actions: the actions a_{t-L+1}, ..., a_{t-1} of x_t, shape ``(B, L - 1, action_dim)``
+    :param history_mask: 1.0 where a step of x_t lies inside the episode, shape ``(B, L)``
+    :param actions: the action a_t, shape ``(B, action_dim)``
+    :param next_observations: the observations of x_{t+1}; its last step is o_{t+1}
+    :param next_history_actions: the actions a_{t-L+2}, ..., a_t of x_{t+1}
+    :param next_history_mask: the mask of x_{t+1}
+    :param dones: 1.0 where the episode terminated at t (not where it was truncated), shape ``(B, 1)``
+    :param rewards: r_t, shape ``(B, 1)``
+    """
+
+    observations: th.Tensor | TensorDict
+    history_actions: th.Tensor
+    history_mask: th.Tensor
+    actions: th.Tensor
+    next_observations: th.Tensor | TensorDict
+    next_history_actions: th.Tensor
+    next_history_mask: th.Tensor
+    dones: th.Tensor
+    rewards: th.Tensor
+
+
+def _check_finite(name: str, value: np.ndarray) -> None:
+    """Raise a clear error when data coming from an environment holds NaN or inf."""
+    if np.issubdtype(value.dtype, np.floating) and not np.all(np.isfinite(value)):
+        bad_envs = np.unique(np.argwhere(~np.isfinite(value))[:, 0]).tolist()
+        raise ValueError(
+            f"The {name} from env index {bad_envs} contains NaN or inf. EPR refuses to store it, because it would "
+            "turn the encoders and the critic into NaN. Find the source with "
+            "stable_baselines3.common.vec_env.VecCheckNan, or clip/clean the values in a wrapper."
+        )
+
+
+class HistoryReplayBuffer(ReplayBuffer):
+    """
+    Replay buffer storing every step once and building history windows of length L at sample time.
+
+    It is a drop-in replacement of SB3's ``ReplayBuffer`` (it subclasses it, so ``save_replay_buffer`` and
+    ``load_replay_buffer`` work), with the same constructor plus ``history_length``.
+
+    :param buffer_size: Max number of elements in the buffer
+    :param observation_space: Observation space
+    :param action_space: Action space
+    :param device: PyTorch device
+    :param n_envs: Number of parallel environments
+    :param optimize_memory_usage: Do not store the next observation separately: o_{t+1} is read from the next
+        slot, and the final observation of each episode is kept aside. Unlike SB3's ``ReplayBuffer``, this is
+        exact, also together with ``handle_timeout_termination``.
+    :param handle_timeout_termination: Handle timeout termination (due to timelimit) separately and treat the
+        task as infinite horizon task (done is only set where the episode terminated).
+    :param history_length: L, the number of observations in a window (L = 1 is the plain MDP case)
+    """
+
+    observations: ObsArrays  # type: ignore[assignment]
+    next_observations: ObsArrays  # type: ignore[assignment]
+    dones: np.ndarray
+    timeouts: np.ndarray
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        history_length: int = 1,
+    ):
+        if int(history_length) < 1:
+            raise ValueError(f"history_length must be >= 1 (1 is the MDP case), got {history_length}")
+        if int(buffer_size) < 2:
+            raise ValueError(f"buffer_size must be >= 2, got {buffer_size}")
+        if not isinstance(action_space, spaces.Box):
+            raise TypeError(f"HistoryReplayBuffer needs a Box action space, got {action_space}")
+        # Skip ReplayBuffer.__init__: it allocates per-step arrays of its own layout
+        super(ReplayBuffer, self).__init__(buffer_size, observation_space, action_space, device, n_envs=n_envs)
+        self.buffer_size = max(buffer_size // n_envs, 2)
+        self.history_length = int(history_length)
+        self.optimize_memory_usage = optimize_memory_usage
+        self.handle_timeout_termination = handle_timeout_termination
+        self.is_dict = isinstance(observation_space, spaces.Dict)
+
+        self._obs_spaces: dict[str, spaces.Space] = (
+            dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict) else {_BOX_KEY: observation_space}
+        )
+        self._obs_shapes = {key: get_obs_shape(space) for key, space in self._obs_spaces.items()}
+
+        def alloc(key: str) -> np.ndarray:
+            dtype = self._obs_spaces[key].dtype
+            return np.zeros((self.buffer_size, self.n_envs, *self._obs_shapes[key]), dtype=dtype)  # type: ignore[misc]
+
+        self.observations = {key: alloc(key) for key in self._obs_spaces}
+        self.next_observations = {} if optimize_memory_usage else {key: alloc(key) for key in self._obs_spaces}
+        # Final observations of the episodes, kept aside when optimize_memory_usage=True: {(pos, env): obs}
+        self._final_observations: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+
+        self.action_dim = get_action_dim(action_space)
+        self.actions = np.zeros((self.buffer_size, self.n_envs, self.action_dim), dtype=np.float32)
+        self.rewards = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
+        # Episode ends (terminated or truncated), and truncations among them
+        self.dones = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        self.timeouts = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        # Index of each step inside its episode (0 at the first step), saturating
+        self.episode_steps = np.zeros((self.buffer_size, self.n_envs), dtype=np.uint16)
+        self._current_episode_step = np.zeros(self.n_envs, dtype=np.int64)
+
+    # ------------------------------------------------------------------ writing
+    def _as_arrays(self, obs: np.ndarray | dict[str, np.ndarray]) -> ObsArrays:
+        if self.is_dict:
+            assert isinstance(obs, dict)
+            return {key: np.asarray(obs[key]).reshape((self.n_envs, *self._obs_shapes[key])) for key in self._obs_spaces}
+        return {_BOX_KEY: np.asarray(obs).reshape((self.n_envs, *self._obs_shapes[_BOX_KEY]))}
+
+    def start_new_episodes(self) -> None:
+        """Mark the next stored step of every env as the first of an episode (call it after ``env.reset()``)."""
+        self._current_episode_step[:] = 0
+
+    def add(  # type: ignore[override]
+        self,
+        obs: np.ndarray | dict[str, np.ndarray],
+        next_obs: np.ndarray | dict[str, np.ndarray],
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        obs_arrays, next_arrays = self._as_arrays(obs), self._as_arrays(next_obs)
+        reward = np.asarray(reward, dtype=np.float32).reshape(self.n_envs)
+        for key in obs_arrays:
+            _check_finite(f"observation '{key}'", obs_arrays[key])
+            _check_finite(f"next observation '{key}'", next_arrays[key])
+        _check_finite("reward", reward)
+        done = np.asarray(done, dtype=bool).reshape(self.n_envs)
+
+        pos = self.pos
+        for key in obs_arrays:
+            self.observations[key][pos] = obs_arrays[key]
+            if self.optimize_memory_usage:
+                # o_{t+1} goes in the next slot; it is overwritten by the next add (same value unless the episode ended)
+                self.observations[key][(pos + 1) % self.buffer_size] = next_arrays[key]
+            else:
+                self.next_observations[key][pos] = next_arrays[key]
+        if self.optimize_memory_usage:
+            for env_idx in range(self.n_envs):
+                self._final_observations.pop((pos, env_idx), None)
+                if done[env_idx]:
+                    self._final_observations[(pos, env_idx)] = {k: v[env_idx].copy() for k, v in next_arrays.items()}
+
+        self.actions[pos] = np.asarray(action).reshape((self.n_envs, self.action_dim))
+        self.rewards[pos] = reward
+        self.dones[pos] = done
+        if self.handle_timeout_termination:
+            self.timeouts[pos] = [info.get("TimeLimit.truncated", False) for info in infos]
+        self.episode_steps[pos] = np.minimum(self._current_episode_step, _MAX_EPISODE_STEP)
+        self._current_episode_step = np.where(done, 0, self._current_episode_step + 1)
+
+        self.pos += 1
+        if self.pos == self.buffer_size:
+            self.full = True
+            self.pos = 0
+
+    # ------------------------------------------------------------------ reading
+    def _valid_positions(self) -> np.ndarray:
+        """Positions that may be sampled as t."""
+        if not self.full:
+            return np.arange(self.pos)
+        if self.optimize_memory_usage:
+            # The slot at the write head holds o_{t+1} of the newest step, not its own observation
+            return (np.arange(1, self.buffer_size) + self.pos) % self.buffer_size
+        return np.arange(self.buffer_size)
+
+    def _sample_positions(self, batch_size: int) -> np.ndarray:
+        upper = self.buffer_size if self.full else self.pos
+        if upper == 0:
+            raise RuntimeError("Cannot sample from an empty replay buffer")
+        if self.full and self.optimize_memory_usage:
+            return (np.random.randint(1, self.buffer_size, size=batch_size) + self.pos) % self.buffer_size
+        return np.random.randint(0, upper, size=batch_size)
+
+    def _window_indices(self, batch_inds: np.ndarray, env_inds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Positions of the window of each sampled t and the mask of the steps inside its episode.
+
+        :return: positions ``(B, L)`` from oldest to newest, and a boolean mask ``(B, L)``
+        """
+        offsets = np.arange(self.history_length - 1, -1, -1)  # k = L-1, ..., 0
+        positions = (batch_inds[:, None] - offsets[None, :]) % self.buffer_size
+        max_back = self.episode_steps[batch_inds, env_inds].astype(np.int64)
+        # Never look past the oldest step still in the buffer (the write head)
+        if self.full:
+            first_valid = 1 if self.optimize_memory_usage else 0
+            age = (batch_inds - self.pos) % self.buffer_size - first_valid
+        else:
+            age = batch_inds
+        max_back = np.minimum(max_back, age)
+        mask = offsets[None, :] <= max_back[:, None]
+        return positions, mask
+
+    def _gather_obs(self, positions: np.ndarray, env_inds: np.ndarray, mask: np.ndarray, env: VecNormalize | None) -> ObsArrays:
+        out = {}
+        for key, array in self.observations.items():
+            values = array[positions, env_inds[:, None]]
+            values = self._normalize_obs_arrays({key: values}, env)[key]
+            values[~mask] = 0
+            out[key] = values
+        return out
+
+    def _next_obs(self, batch_inds: np.ndarray, env_inds: np.ndarray) -> ObsArrays:
+        if not self.optimize_memory_usage:
+            return {key: array[batch_inds, env_inds] for key, array in self.next_observations.items()}
+        next_inds = (batch_inds + 1) % self.buffer_size
+        out = {key: array[next_inds, env_inds].copy() for key, array in self.observations.items()}
+        for row in np.flatnonzero(self.dones[batch_inds, env_inds]):
+            final = self._final_observations[(int(batch_inds[row]), int(env_inds[row]))]
+            for key in out:
+                out[key][row] = final[key]
+        return out
+
+    def _normalize_obs_arrays(self, obs: ObsArrays, env: VecNormalize | None) -> ObsArrays:
+        if env is None:
+            return {key: value.copy() for key, value in obs.items()}
+        if self.is_dict:
+            return env.normalize_obs(obs)  # type: ignore[return-value]
+        return {_BOX_KEY: env.normalize_obs(obs[_BOX_KEY])}  # type: ignore[dict-item]
+
+    def _to_obs_tensor(self, obs: ObsArrays) -> th.Tensor | TensorDict:
+        tensors = {key: self.to_torch(value) for key, value in obs.items()}
+        return tensors if self.is_dict else tensors[_BOX_KEY]
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> HistoryReplayBufferSamples:  # type: ignore[override]
+        """
+        Sample a batch of windows.
+
+        :param batch_size: Number of transitions to sample
+        :param env: associated VecNormalize, to normalize the observations and rewards
+        """
+        batch_inds = self._sample_positions(batch_size)
+        return self._get_samples(batch_inds, env=env)
+
+    def _get_samples(  # type: ignore[override]
+        self, batch_inds: np.ndarray, env: VecNormalize | None = None, env_indices: np.ndarray | None = None
+    ) -> HistoryReplayBufferSamples:
+        env_inds = np.random.randint(0, self.n_envs, size=len(batch_inds)) if env_indices is None else env_indices
+        positions, mask = self._window_indices(batch_inds, env_inds)
+        window = self._gather_obs(positions, env_inds, mask, env)
+        actions = self.actions[positions, env_inds[:, None]]  # (B, L, A): a_{t-L+1}, ..., a_t
+        actions[~mask] = 0.0
+
+        next_obs = self._normalize_obs_arrays(
+            {key: value[:, None] for key, value in self._next_obs(batch_inds, env_inds).items()}, env
+        )
+        next_window = {key: np.concatenate([window[key][:, 1:], next_obs[key]], axis=1) for key in window}
+        next_mask = np.concatenate([mask[:, 1:], np.ones((len(batch_inds), 1), dtype=bool)], axis=1)
+
+        terminated = self.dones[batch_inds, env_inds] & ~self.timeouts[batch_inds, env_inds]
+        rewards = self._normalize_reward(self.rewards[batch_inds, env_inds].reshape(-1, 1), env)
+        return HistoryReplayBufferSamples(
+            observations=self._to_obs_tensor(window),
+            history_actions=self.to_torch(actions[:, :-1]),
+            history_mask=self.to_torch(mask.astype(np.float32)),
+            actions=self.to_torch(actions[:, -1]),
+            next_observations=self._to_obs_tensor(next_window),
+            next_history_actions=self.to_torch(actions[:, 1:]),
+            next_history_mask=self.to_torch(next_mask.astype(np.float32)),
+            dones=self.to_torch(terminated.astype(np.float32).reshape(-1, 1)),
+            rewards=self.to_torch(rewards.astype(np.float32)),
+        )
+
+    def sample_observations(self, n_observations: int, env: VecNormalize | None = None) -> th.Tensor | TensorDict:
+        """
+        Sample single observations uniformly from the buffer (extra negatives o_i ~ p(o) of eq. 18).
+
+        :param n_observations: number of observations
+        :param env: associated VecNormalize
+        """
+        batch_inds = self._sample_positions(n_observations)
+        env_inds = np.random.randint(0, self.n_envs, size=n_observations)
+        obs = {key: array[batch_inds, env_inds] for key, array in self.observations.items()}
+        return self._to_obs_tensor(self._normalize_obs_arrays(obs, env))
+
+
+class DictHistoryReplayBuffer(HistoryReplayBuffer):
+    """
+    :class:`HistoryReplayBuffer` for Dict observation spaces: each key is stored once per step (images as uint8),
+    and windows are returned as dicts of ``(B, L, *shape)`` tensors.
+
+    Same parameters as :class:`HistoryReplayBuffer`.
+    """
+
+    def __init__(self, buffer_size: int, observation_space: spaces.Space, *args: Any, **kwargs: Any):
+        if not isinstance(observation_space, spaces.Dict):
+            raise TypeError(f"DictHistoryReplayBuffer needs a Dict observation space, got {observation_space}")
+        super().__init__(buffer_size, observation_space, *args, **kwargs)

@@ -1,0 +1,510 @@
+"""
+EPR's policy: the encoders f and g, the random features phi, the random-feature critic and the SAC actor.
+
+Every term of the paper (DESIGN.md section 1) that is a function of the networks lives here:
+
+- f(x_t, a_t) and its normalisation f~ = f / ||f||          -> :meth:`EPRPolicy.embed_history`
+- g(o_{t+1})                                                -> :meth:`EPRPolicy.embed_observation`
+- eq. 18, the energy-based contrastive loss                 -> :func:`representation_loss`
+- omega_i ~ N(0, I_d), i = 1..n                             -> ``EPRPolicy.random_directions``
+- eq. 9, phi(x, a)                                          -> :func:`random_features`
+- Q(x, a) = w1^T phi + w2^T sigma(W3^T phi), twin heads     -> :class:`RandomFeatureCritic`
+- the SAC tanh-Gaussian actor pi(a | x)                     -> ``EPRPolicy.actor`` (SB3's SAC ``Actor``)
+"""
+
+import math
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import get_action_dim, maybe_transpose, preprocess_obs
+from stable_baselines3.common.torch_layers import (
+    BaseFeaturesExtractor,
+    CombinedExtractor,
+    FlattenExtractor,
+    NatureCNN,
+    create_mlp,
+)
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.utils import is_vectorized_observation
+from stable_baselines3.sac.policies import Actor
+from torch import nn
+from torch.nn import functional as F
+
+from sb3_epr.common.history import HistoryState, HistoryWindow
+
+DEFAULT_NET_ARCH: dict[str, list[int]] = {"pi": [256, 256], "f": [256, 256], "g": [256, 256], "qf": [128]}
+
+
+def representation_loss(
+    f_normalized: th.Tensor,
+    g_positive: th.Tensor,
+    g_negatives: th.Tensor,
+    energy_lambda: float,
+    normalization_coef: float,
+) -> th.Tensor:
+    r"""
+    The energy-based contrastive loss of eq. 18, averaged over the batch:
+
+    .. math::
+        \ell = \widehat{\mathbb{E}}\Big[-\big(\tilde f(x_t,a_t)^\top g(o_{t+1}) + \lambda\big)
+               + \alpha \Big(\log \tfrac{1}{m}\sum_{i=1}^m \exp\big(\tilde f(x_t,a_t)^\top g(o_i) + \lambda\big)\Big)^2\Big]
+
+    We use the **mean** over the m negatives (eq. 16) rather than eq. 18's plain sum, so that the normalisation
+    target log E_o[exp(energy)] = 0 of eq. 7 does not move with m. The positive term is the energy
+    f~^T g + lambda (eq. 18 prints ``+ lambda`` after the minus sign; as a constant it does not change the
+    gradients). All B x m scores come from one matmul.
+
+    :param f_normalized: f~(x_t, a_t), shape ``(B, d)``, unit norm
+    :param g_positive: g(o_{t+1}) of each row, shape ``(B, d)``
+    :param g_negatives: g(o_i) of the m negatives o_i ~ p(o), shape ``(m, d)`` (the batch's next observations,
+        optionally with extra observations from the buffer)
+    :param energy_lambda: lambda of eq. 6
+    :param normalization_coef: alpha, the weight of the normalisation term
+    :return: the scalar loss
+    """
+    positive_energy = (f_normalized * g_positive).sum(dim=1) + energy_lambda
+    energies = f_normalized @ g_negatives.T + energy_lambda  # (B, m)
+    log_partition = th.logsumexp(energies, dim=1) - math.log(g_negatives.shape[0])
+    return (-positive_energy + normalization_coef * log_partition.pow(2)).mean()
+
+
+def random_features(f_normalized: th.Tensor, random_directions: th.Tensor, energy_lambda: float) -> th.Tensor:
+    r"""
+    The random features phi of eq. 9, scaled by 1/sqrt(n) so that phi^T psi estimates the kernel:
+
+    .. math::
+        \phi_i(x, a) = \tfrac{1}{\sqrt n}\exp\big((\lambda - \tfrac12)\|\tilde f\|^2 + \omega_i^\top \tilde f\big)
+
+    It is computed in log space: the exponent is formed first, then exponentiated once; it is clamped at 80
+    (exp(80) ~ 5e34) so nothing overflows even in float32. With the unit-norm f~ of eq. 18 the exponent is
+    bounded by ||omega_i|| + |lambda - 1/2| anyway.
+
+    :param f_normalized: f~(x, a), ``(B, d)``
+    :param random_directions: omega, ``(n, d)``, drawn once from N(0, I_d) and never trained
+    :param energy_lambda: lambda
+    :return: phi, ``(B, n)``
+    """
+    n_features = random_directions.shape[0]
+    log_phi = (
+        (energy_lambda - 0.5) * f_normalized.pow(2).sum(dim=1, keepdim=True)
+        + f_normalized @ random_directions.T
+        - 0.5 * math.log(n_features)
+    )
+    return th.exp(th.clamp(log_phi, max=80.0))
+
+
+class RandomFeatureCritic(nn.Module):
+    r"""
+    ``n_critics`` heads on the random features: :math:`Q_j(x,a) = w_{1,j}^\top\phi + w_{2,j}^\top\sigma(W_{3,j}^\top\phi)`.
+
+    All heads are evaluated with two matmuls (their W3 are stacked).
+
+    :param n_features: n, the number of random features
+    :param hidden_dim: the width of W3 (the paper's critic size (1024, 1) means hidden_dim=1024)
+    :param n_critics: number of heads (2 for clipped double Q, as in SAC)
+    :param activation_fn: sigma
+    """
+
+    def __init__(self, n_features: int, hidden_dim: int, n_critics: int = 2, activation_fn: type[nn.Module] = nn.ReLU):
+        super().__init__()
+        self.n_critics = n_critics
+        self.hidden_dim = hidden_dim
+        self.linear = nn.Linear(n_features, n_critics)  # w1 (with a bias) of every head
+        self.hidden = nn.Linear(n_features, n_critics * hidden_dim)  # W3 of every head
+        self.activation = activation_fn()
+        self.out_weight = nn.Parameter(th.empty(n_critics, hidden_dim))  # w2 of every head
+        nn.init.uniform_(self.out_weight, -1.0 / math.sqrt(hidden_dim), 1.0 / math.sqrt(hidden_dim))
+
+    def forward(self, phi: th.Tensor) -> th.Tensor:
+        """
+        :param phi: ``(B, n)``
+        :return: Q of every head, ``(B, n_critics)``
+        """
+        hidden = self.activation(self.hidden(phi)).view(-1, self.n_critics, self.hidden_dim)
+        return self.linear(phi) + (hidden * self.out_weight).sum(dim=2)
+
+
+def _as_hidden_dim(qf_arch: list[int] | int) -> int:
+    if isinstance(qf_arch, int):
+        return qf_arch
+    if len(qf_arch) != 1:
+        raise ValueError(f"net_arch['qf'] must hold one hidden width (Q = w1'phi + w2'sigma(W3'phi)), got {qf_arch}")
+    return qf_arch[0]
+
+
+class EPRPolicy(BasePolicy):
+    """
+    Policy of EPR: history encoder f, observation encoder g, fixed random directions omega, twin random-feature
+    critic heads with target copies, and a SAC actor reading the history window.
+
+    A per-step features extractor (flatten, NatureCNN or CombinedExtractor) is applied to every step of the window
+    with shared weights; the window's input to f and to the actor is the concatenation of the step features, the
+    L - 1 actions between them, and (for L > 1) the mask of the steps inside the episode.
+
+    :param observation_space: Observation space
+    :param action_space: Action space (Box)
+    :param lr_schedule: Learning rate schedule of the actor and critic
+    :param net_arch: widths, a dict with keys ``pi`` (actor), ``f``, ``g`` (encoders) and ``qf`` (the one hidden
+        width of W3); missing keys take the defaults ``{pi: [256, 256], f: [256, 256], g: [256, 256], qf: [128]}``
+    :param activation_fn: Activation function of the actor and the encoders (and sigma of the critic)
+    :param history_length: L, number of observations in the window x_t
+    :param embedding_dim: d, the size of f and g
+    :param n_random_features: n, the number of random directions omega_i
+    :param energy_lambda: lambda of the energy f^T (g + lambda f)
+    :param critic_trains_encoder: if True the critic reads phi from the online f and its TD loss trains f too
+        ("joint"); if False phi comes from the target copy of f, with gradients stopped (as in CTRL-SAC/SPEDE)
+    :param model_learning_rate: learning rate of f, g (and the shared features extractor)
+    :param use_sde: Whether to use generalized State Dependent Exploration
+    :param log_std_init: Initial value for the log standard deviation
+    :param use_expln: Use ``expln()`` instead of ``exp()`` for gSDE
+    :param clip_mean: Clip the mean output when using gSDE
+    :param features_extractor_class: per-step features extractor
+    :param features_extractor_kwargs: its keyword arguments
+    :param normalize_images: Whether to divide images by 255
+    :param optimizer_class: optimizer
+    :param optimizer_kwargs: its keyword arguments
+    :param n_critics: number of critic heads
+    """
+
+    actor: Actor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        history_length: int = 1,
+        embedding_dim: int = 64,
+        n_random_features: int = 256,
+        energy_lambda: float = 0.0,
+        critic_trains_encoder: bool = True,
+        model_learning_rate: float | Schedule = 3e-4,
+        use_sde: bool = False,
+        log_std_init: float = -3,
+        use_expln: bool = False,
+        clip_mean: float = 2.0,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+    ):
+        if not isinstance(action_space, spaces.Box):
+            raise TypeError(f"EPR is for continuous control: the action space must be a gymnasium Box, got {action_space}")
+        for name, value in (
+            ("history_length", history_length),
+            ("embedding_dim", embedding_dim),
+            ("n_random_features", n_random_features),
+            ("n_critics", n_critics),
+        ):
+            if int(value) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value}")
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor_class,
+            features_extractor_kwargs,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            squash_output=True,
+            normalize_images=normalize_images,
+        )
+        arch = dict(DEFAULT_NET_ARCH)
+        if net_arch is not None:
+            if not isinstance(net_arch, dict):
+                raise TypeError(f"net_arch must be a dict with keys among {sorted(DEFAULT_NET_ARCH)}, got {net_arch!r}")
+            unknown = set(net_arch) - set(DEFAULT_NET_ARCH)
+            if unknown:
+                raise ValueError(f"Unknown net_arch keys {sorted(unknown)}; expected keys among {sorted(DEFAULT_NET_ARCH)}")
+            arch.update(net_arch)
+        for key, widths in arch.items():
+            for width in [widths] if isinstance(widths, int) else widths:
+                if int(width) < 1:
+                    raise ValueError(f"net_arch['{key}'] widths must be positive, got {widths}")
+        self.net_arch = arch
+        self.activation_fn = activation_fn
+        self.history_length = int(history_length)
+        self.embedding_dim = int(embedding_dim)
+        self.n_random_features = int(n_random_features)
+        self.energy_lambda = float(energy_lambda)
+        self.critic_trains_encoder = critic_trains_encoder
+        self.model_learning_rate = model_learning_rate
+        self.use_sde = use_sde
+        self.log_std_init = log_std_init
+        self.use_expln = use_expln
+        self.clip_mean = clip_mean
+        self.n_critics = n_critics
+        self._build(lr_schedule)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        action_dim = get_action_dim(self.action_space)
+        # One per-step encoder, shared by f, g and the actor
+        self.features_extractor = self.make_features_extractor()
+        step_dim = self.features_extractor.features_dim
+        length = self.history_length
+        self.history_dim = length * step_dim + (length - 1) * action_dim + (length if length > 1 else 0)
+
+        def mlp(in_dim: int, widths: list[int], out_dim: int) -> nn.Sequential:
+            return nn.Sequential(*create_mlp(in_dim, out_dim, list(widths), self.activation_fn))
+
+        self.history_encoder = mlp(self.history_dim + action_dim, self.net_arch["f"], self.embedding_dim)  # f
+        self.history_encoder_target = mlp(self.history_dim + action_dim, self.net_arch["f"], self.embedding_dim)
+        self.history_encoder_target.load_state_dict(self.history_encoder.state_dict())
+        self.history_encoder_target.requires_grad_(False)
+        self.observation_encoder = mlp(step_dim, self.net_arch["g"], self.embedding_dim)  # g
+        # omega_i ~ N(0, I_d): fixed, saved in the state dict, never trained (seeded by the algorithm's seed)
+        self.register_buffer("random_directions", th.randn(self.n_random_features, self.embedding_dim))
+
+        hidden_dim = _as_hidden_dim(self.net_arch["qf"])
+        self.critic = RandomFeatureCritic(self.n_random_features, hidden_dim, self.n_critics, self.activation_fn)
+        self.critic_target = RandomFeatureCritic(self.n_random_features, hidden_dim, self.n_critics, self.activation_fn)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+
+        history_space = spaces.Box(-np.inf, np.inf, shape=(self.history_dim,), dtype=np.float32)
+        self.actor = Actor(
+            history_space,
+            self.action_space,
+            net_arch=list(self.net_arch["pi"]),
+            features_extractor=FlattenExtractor(history_space),
+            features_dim=self.history_dim,
+            activation_fn=self.activation_fn,
+            use_sde=self.use_sde,
+            log_std_init=self.log_std_init,
+            use_expln=self.use_expln,
+            clip_mean=self.clip_mean,
+            normalize_images=False,
+        )
+
+        model_lr = self.model_learning_rate(1.0) if callable(self.model_learning_rate) else self.model_learning_rate
+        model_params = [
+            *self.features_extractor.parameters(),
+            *self.history_encoder.parameters(),
+            *self.observation_encoder.parameters(),
+        ]
+        self.model_optimizer = self.optimizer_class(model_params, lr=model_lr, **self.optimizer_kwargs)
+        self.critic_optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.critic_target.train(False)
+        self.history_encoder_target.train(False)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                net_arch=self.net_arch,
+                activation_fn=self.activation_fn,
+                history_length=self.history_length,
+                embedding_dim=self.embedding_dim,
+                n_random_features=self.n_random_features,
+                energy_lambda=self.energy_lambda,
+                critic_trains_encoder=self.critic_trains_encoder,
+                model_learning_rate=self.model_learning_rate,
+                use_sde=self.use_sde,
+                log_std_init=self.log_std_init,
+                use_expln=self.use_expln,
+                clip_mean=self.clip_mean,
+                lr_schedule=self._dummy_schedule,  # dummy lr schedule, not needed for loading policy alone
+                features_extractor_class=self.features_extractor_class,
+                features_extractor_kwargs=self.features_extractor_kwargs,
+                n_critics=self.n_critics,
+            )
+        )
+        return data
+
+    # ------------------------------------------------------------------ the paper's terms
+    def step_features(self, observations: PyTorchObs) -> th.Tensor:
+        """Per-step features of single observations ``(N, *obs_shape)`` -> ``(N, F)``."""
+        return self.features_extractor(preprocess_obs(observations, self.observation_space, self.normalize_images))
+
+    def history_features(
+        self, observations: PyTorchObs, history_actions: th.Tensor, history_mask: th.Tensor
+    ) -> th.Tensor:
+        """
+        The flat input that represents the window x_t, shared by f and the actor.
+
+        :param observations: ``(B, L, *obs_shape)`` (a dict of such for Dict spaces)
+        :param history_actions: ``(B, L - 1, action_dim)``
+        :param history_mask: ``(B, L)``
+        :return: ``(B, history_dim)``
+        """
+        batch, length = history_mask.shape
+        if isinstance(observations, dict):
+            flat_obs: PyTorchObs = {key: value.reshape(batch * length, *value.shape[2:]) for key, value in observations.items()}
+        else:
+            flat_obs = observations.reshape(batch * length, *observations.shape[2:])
+        features = self.step_features(flat_obs).view(batch, length, -1) * history_mask.unsqueeze(-1)
+        parts = [features.flatten(1), history_actions.flatten(1)]
+        if length > 1:
+            parts.append(history_mask)
+        return th.cat(parts, dim=1)
+
+    def embed_history(self, history: th.Tensor, actions: th.Tensor, target: bool = False) -> th.Tensor:
+        """
+        f~(x_t, a_t) = f / ||f||.
+
+        :param history: the window's features from :meth:`history_features`
+        :param actions: a_t, scaled to [-1, 1]
+        :param target: read the slow target copy of f (Polyak, ``model_tau``)
+        """
+        encoder = self.history_encoder_target if target else self.history_encoder
+        return F.normalize(encoder(th.cat([history, actions], dim=1)), dim=1)
+
+    def embed_observation(self, observations: PyTorchObs) -> th.Tensor:
+        """g(o): ``(N, *obs_shape)`` -> ``(N, d)``."""
+        return self.observation_encoder(self.step_features(observations))
+
+    def phi(self, f_normalized: th.Tensor) -> th.Tensor:
+        """phi (eq. 9) with this policy's omega and lambda."""
+        return random_features(f_normalized, self.random_directions, self.energy_lambda)
+
+    def q_values(
+        self, history: th.Tensor, actions: th.Tensor, target_encoder: bool = False, target_critic: bool = False
+    ) -> th.Tensor:
+        """
+        Q of every critic head, ``(B, n_critics)``.
+
+        :param history: the window's features
+        :param actions: a, scaled to [-1, 1]
+        :param target_encoder: phi from the target copy of f
+        :param target_critic: the target critic heads
+        """
+        critic = self.critic_target if target_critic else self.critic
+        return critic(self.phi(self.embed_history(history, actions, target=target_encoder)))
+
+    def actor_input(self, history: th.Tensor) -> th.Tensor:
+        """The actor reads the window; a learned per-step encoder (CNN) is trained by f, g and the critic only."""
+        return history.detach() if any(True for _ in self.features_extractor.parameters()) else history
+
+    # ------------------------------------------------------------------ acting
+    def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
+        return self._predict(obs, deterministic=deterministic)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        """Scaled actions from window features ``(B, history_dim)``."""
+        assert isinstance(observation, th.Tensor)
+        return self.actor(self.actor_input(observation), deterministic)
+
+    def reset_noise(self, batch_size: int = 1) -> None:
+        self.actor.reset_noise(batch_size=batch_size)
+
+    def set_training_mode(self, mode: bool) -> None:
+        self.actor.set_training_mode(mode)
+        self.critic.train(mode)
+        self.history_encoder.train(mode)
+        self.observation_encoder.train(mode)
+        self.features_extractor.train(mode)
+        self.training = mode
+
+    def window_tensors(self, window: HistoryWindow | HistoryState) -> th.Tensor:
+        """Window features of a :class:`HistoryWindow` (or state) on the policy's device."""
+        obs: PyTorchObs
+        if isinstance(window.observations, dict):
+            obs = {key: th.as_tensor(value, device=self.device) for key, value in window.observations.items()}
+        else:
+            obs = th.as_tensor(window.observations, device=self.device)
+        actions = th.as_tensor(window.history_actions, device=self.device, dtype=th.float32)
+        mask = th.as_tensor(window.history_mask, device=self.device, dtype=th.float32)
+        return self.history_features(obs, actions, mask)
+
+    def scaled_actions(self, window: HistoryWindow, deterministic: bool = False) -> np.ndarray:
+        """Actions in [-1, 1] (as stored in the buffer) for every env of ``window``."""
+        with th.no_grad():
+            return self._predict(self.window_tensors(window), deterministic).cpu().numpy().reshape(
+                (-1, *self.action_space.shape)  # type: ignore[misc]
+            )
+
+    def _prepare_observation(self, observation: np.ndarray | dict[str, np.ndarray]) -> tuple[Any, bool, int]:
+        """Check the shape, transpose images like SB3 does, and return ``(batched obs, vectorized, n_envs)``."""
+        if isinstance(observation, dict):
+            assert isinstance(self.observation_space, spaces.Dict)
+            obs: Any = {key: maybe_transpose(np.asarray(value), self.observation_space[key]) for key, value in observation.items()}
+            missing = set(self.observation_space.spaces) - set(obs)
+            if missing:
+                raise ValueError(f"The observation dict lacks the keys {sorted(missing)} of the observation space")
+        else:
+            if isinstance(self.observation_space, spaces.Dict):
+                raise ValueError(f"This model expects a dict observation with keys {list(self.observation_space.spaces)}")
+            obs = maybe_transpose(np.asarray(observation), self.observation_space)
+        vectorized = is_vectorized_observation(obs, self.observation_space)  # raises a clear ValueError on bad shapes
+        if isinstance(obs, dict):
+            obs = {key: value.reshape((-1, *self.observation_space[key].shape)) for key, value in obs.items()}  # type: ignore[index]
+            n_envs = next(iter(obs.values())).shape[0]
+        else:
+            obs = obs.reshape((-1, *self.observation_space.shape))  # type: ignore[misc]
+            n_envs = obs.shape[0]
+        return obs, vectorized, n_envs
+
+    def _check_state(self, state: Any, n_envs: int) -> HistoryState:
+        if not isinstance(state, tuple) or len(state) != 4:
+            raise ValueError(
+                "state must be the HistoryState returned by a previous predict() call of an EPR model (or None to "
+                f"start a fresh window), got {type(state).__name__}"
+            )
+        state = HistoryState(*state)
+        mask = np.asarray(state.history_mask)
+        if mask.ndim != 2 or mask.shape[1] != self.history_length:
+            length = mask.shape[1] if mask.ndim == 2 else "unknown"
+            raise ValueError(
+                f"The state passed to predict() holds windows of length {length}, but this model has "
+                f"history_length={self.history_length}. Pass state=None to start a fresh window."
+            )
+        if mask.shape[0] != n_envs:
+            raise ValueError(f"The state passed to predict() is for {mask.shape[0]} envs, but the observation has {n_envs}")
+        return state
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, HistoryState]:
+        """
+        Act from the history window, in the style of sb3-contrib's RecurrentPPO.
+
+        :param observation: the current observation o_t (single or vectorized)
+        :param state: the window returned by the previous call; None starts a fresh window from ``observation``
+        :param episode_start: where True, the window restarts from ``observation`` (as given by evaluate_policy)
+        :param deterministic: return the mean action of the tanh-Gaussian
+        :return: the action (in the env's bounds) and the new state (the window with the action just chosen)
+        """
+        self.set_training_mode(False)
+        obs, vectorized, n_envs = self._prepare_observation(observation)
+        window = HistoryWindow(self.observation_space, self.action_space, self.history_length, n_envs)  # type: ignore[arg-type]
+        if state is None:
+            window.reset(obs)
+        else:
+            checked = self._check_state(state, n_envs)
+            window.load_state(checked)
+            starts = None if episode_start is None else np.asarray(episode_start, dtype=bool).reshape(n_envs)
+            window.push(checked.last_actions, obs, starts)
+        scaled = self.scaled_actions(window, deterministic)
+        actions = self.unscale_action(scaled)
+        new_state = window.to_state(scaled)
+        if not vectorized:
+            actions = actions.squeeze(axis=0)
+        return actions, new_state
+
+
+MlpPolicy = EPRPolicy
+
+
+class CnnPolicy(EPRPolicy):
+    """EPRPolicy with SB3's NatureCNN applied to each image of the window (shared weights)."""
+
+    def __init__(self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN, **kwargs: Any):
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+
+
+class MultiInputPolicy(EPRPolicy):
+    """EPRPolicy with SB3's CombinedExtractor (a CNN per image key, flatten otherwise) for Dict observations."""
+
+    def __init__(self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor, **kwargs: Any):
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
