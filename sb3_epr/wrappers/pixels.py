@@ -20,6 +20,9 @@ its value at the end of the episode).
 The returned env is a :class:`PixelGoalEnv` (a plain ``gym.Env`` holding the wrapper stack in ``.env``, with the
 simulator env in ``.base_env``), not a wrapper, so that it is not detected as a goal-conditioned env.
 
+By default (``fast_render=True``) multisampling, shadows and reflections are disabled, which makes software
+(CPU) rendering several times faster (see ``benchmarks/render_speed.py``).
+
 The Meta-World corner cameras render upside down, the frames are flipped vertically (``flip_vertical=True``).
 """
 
@@ -224,13 +227,32 @@ def _check_render_mode(render_mode: str | None) -> None:
         raise ValueError(f"Pixel envs render offscreen, render_mode must be None or 'rgb_array', got {render_mode!r}")
 
 
+def set_fast_rendering(env: gym.Env) -> None:
+    """
+    Cheaper offscreen rendering for CPU (software OpenGL): no multisampling, no shadows, no reflections.
+    Must be called before the first ``render()`` (multisampling is fixed when the OpenGL context is created).
+
+    :param env: (wrapped) Gymnasium MuJoCo env (``MujocoRenderer`` in ``env.unwrapped.mujoco_renderer``)
+    """
+    import mujoco
+
+    base = env.unwrapped
+    base.model.vis.quality.offsamples = 0
+    viewer = base.mujoco_renderer._get_viewer("rgb_array")
+    viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+    viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
+
 def _wrap_pixels(
     env: gym.Env,
     position_fn: Callable[[gym.Env], np.ndarray],
     goal_fn: Callable[[gym.Env], np.ndarray],
     image_only: bool,
     flip_vertical: bool,
+    fast_render: bool,
 ) -> gym.Env:
+    if fast_render:
+        set_fast_rendering(env)
     env = GoalDistanceInfo(env, position_fn=position_fn, goal_fn=goal_fn)
     env = AddRenderObservation(env, render_only=image_only, render_key="pixels")
     env = GoalImageObservation(env, goal_fn=goal_fn, image_only=image_only, flip_vertical=flip_vertical)
@@ -242,6 +264,7 @@ def make_fetch_reach_pixels_env(
     height: int = DEFAULT_IMAGE_SIZE,
     image_only: bool = False,
     camera_config: dict[str, Any] | None = None,
+    fast_render: bool = True,
     render_mode: str | None = None,
     **kwargs: Any,
 ) -> gym.Env:
@@ -253,6 +276,7 @@ def make_fetch_reach_pixels_env(
     :param image_only: Image-only observation (``Box``) instead of ``Dict(image, goal)``
     :param camera_config: MuJoCo free-camera config (distance, azimuth, elevation, lookat),
         defaults to :data:`FETCH_CAMERA_CONFIG`
+    :param fast_render: Disable multisampling, shadows and reflections (see :func:`set_fast_rendering`)
     :param render_mode: Only ``None``/``"rgb_array"`` (the env always renders offscreen)
     :param kwargs: Other kwargs for ``gym.make("FetchReach-v4")`` (e.g. ``reward_type="dense"``)
     :return: The env
@@ -269,7 +293,9 @@ def make_fetch_reach_pixels_env(
         default_camera_config=FETCH_CAMERA_CONFIG if camera_config is None else camera_config,
         **kwargs,
     )
-    return _wrap_pixels(env, fetch_gripper_position, fetch_goal, image_only=image_only, flip_vertical=False)
+    return _wrap_pixels(
+        env, fetch_gripper_position, fetch_goal, image_only=image_only, flip_vertical=False, fast_render=fast_render
+    )
 
 
 def make_metaworld_pixels_env(
@@ -280,6 +306,7 @@ def make_metaworld_pixels_env(
     camera_name: str = METAWORLD_CAMERA,
     flip_vertical: bool = True,
     seed: int | None = None,
+    fast_render: bool = True,
     render_mode: str | None = None,
     **kwargs: Any,
 ) -> gym.Env:
@@ -295,6 +322,7 @@ def make_metaworld_pixels_env(
     :param camera_name: Meta-World camera (``corner``, ``corner2``, ``corner3``, ``topview``, ``behindGripper``...)
     :param flip_vertical: Flip the frames vertically (the corner cameras render upside down)
     :param seed: Seed of the MT1 benchmark (task sampling)
+    :param fast_render: Disable multisampling, shadows and reflections (see :func:`set_fast_rendering`)
     :param render_mode: Only ``None``/``"rgb_array"`` (the env always renders offscreen)
     :param kwargs: Other kwargs for ``gym.make("Meta-World/MT1", ...)``
     :return: The env
@@ -314,7 +342,14 @@ def make_metaworld_pixels_env(
         disable_env_checker=True,
         **kwargs,
     )
-    return _wrap_pixels(env, metaworld_hand_position, metaworld_goal, image_only=image_only, flip_vertical=flip_vertical)
+    return _wrap_pixels(
+        env,
+        metaworld_hand_position,
+        metaworld_goal,
+        image_only=image_only,
+        flip_vertical=flip_vertical,
+        fast_render=fast_render,
+    )
 
 
 PIXEL_ENVS: dict[str, tuple[str, dict[str, Any]]] = {
