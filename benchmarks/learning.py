@@ -14,6 +14,7 @@ It prints a table (mean and std over seeds of the last evaluation, and of the be
 import argparse
 import json
 import pathlib
+import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
@@ -71,7 +72,9 @@ def run_one(name: str, seed: int, steps: int, eval_freq: int, eval_episodes: int
     env = make_vec_env(env_id, n_envs=1, seed=seed, wrapper_class=wrapper)
     eval_env = make_vec_env(env_id, n_envs=1, seed=10_000 + seed, wrapper_class=wrapper)
     model = factory(env, seed)
-    callback = EvalCallback(eval_env, eval_freq=eval_freq, n_eval_episodes=eval_episodes, deterministic=True, verbose=0)
+    callback = EvalCallback(
+        eval_env, eval_freq=eval_freq, n_eval_episodes=eval_episodes, deterministic=True, verbose=0, log_path=tempfile.mkdtemp()
+    )
     start = time.perf_counter()
     model.learn(steps, callback=callback)
     wall = time.perf_counter() - start

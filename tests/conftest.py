@@ -1,0 +1,19 @@
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
+
+# Small sizes for every EPR built in the tests: a few hundred steps run in seconds on 2 cores
+SMALL = dict(
+    learning_starts=50,
+    batch_size=32,
+    embedding_dim=8,
+    n_random_features=16,
+    policy_kwargs=dict(net_arch=dict(pi=[16], f=[16], g=[16], qf=[16])),
+)
+
+
+@pytest.fixture
+def small_kwargs():
+    return {**SMALL, "policy_kwargs": {**SMALL["policy_kwargs"]}}
