@@ -17,3 +17,10 @@ SMALL = dict(
 @pytest.fixture
 def small_kwargs():
     return {**SMALL, "policy_kwargs": {**SMALL["policy_kwargs"]}}
+
+
+def pytest_configure(config):
+    # two xdist workers on two cores: one torch thread each
+    import torch
+
+    torch.set_num_threads(1)

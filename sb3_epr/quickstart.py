@@ -1,0 +1,35 @@
+"""
+Train EPR on a small task, evaluate it, save it and say where: ``python -m sb3_epr.quickstart``.
+
+    python -m sb3_epr.quickstart --env PendulumNoVel-v1 --history-length 4 --steps 20000
+"""
+
+import argparse
+import pathlib
+
+import gymnasium as gym
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_epr import EPR
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Pendulum-v1", help="a gymnasium id with a Box action space")
+    parser.add_argument("--steps", type=int, default=20_000, help="env steps to train for")
+    parser.add_argument("--history-length", type=int, default=1, help="L, the window of the history encoder")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("epr_quickstart"), help="where to save")
+    args = parser.parse_args()
+
+    model = EPR("MlpPolicy", args.env, history_length=args.history_length, seed=args.seed, verbose=0)
+    model.learn(args.steps, progress_bar=True)
+    mean, std = evaluate_policy(model, gym.make(args.env), n_eval_episodes=args.eval_episodes, deterministic=True)
+    model.save(args.out)
+    print(f"EPR on {args.env} after {args.steps} steps: mean return {mean:.1f} +/- {std:.1f} over {args.eval_episodes} episodes")
+    print(f"saved the model to {args.out.with_suffix('.zip').resolve()}")
+
+
+if __name__ == "__main__":
+    main()
