@@ -1,0 +1,204 @@
+"""
+Learning benchmark on a MuJoCo POMDP: EPR with a history window against SB3 SAC on ``HopperNoVel-v5``
+(Hopper-v5 with the velocities masked out, see :mod:`sb3_epr.wrappers.pomdp`).
+
+Every run is evaluated deterministically every ``--eval-freq`` steps over ``--eval-episodes`` episodes with SB3's
+EvalCallback (EPR's ``predict`` carries the history window as its state, so EvalCallback works unchanged).
+Finished runs are stored in the JSON file and not recomputed, so a later call can add seeds
+(delete the file, or change ``--steps``/``--eval-*``, to start over).
+
+    python benchmarks/pomdp_learning.py --seeds 0          # one seed of every run (EPR L=4 and SAC)
+    python benchmarks/pomdp_learning.py --seeds 0 1 2      # add seeds 1 and 2
+    python benchmarks/pomdp_learning.py --runs epr_L4 --seeds 1
+
+It prints a table (mean and std over seeds of the last evaluation, and of the best one) and writes
+``benchmarks/results/pomdp_learning.json`` and ``benchmarks/results/pomdp_learning.png``.
+"""
+
+import argparse
+import json
+import pathlib
+import tempfile
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+
+import sb3_epr  # noqa: F401  (registers the NoVel-v5 envs)
+from sb3_epr import EPR
+
+RESULTS = pathlib.Path(__file__).parent / "results"
+LEARNING_STARTS = 5_000
+
+
+def sac(env: Any, seed: int) -> BaseAlgorithm:
+    """SB3's SAC with its defaults (actor and critics 256x256), the same warm-up as EPR."""
+    return SAC("MlpPolicy", env, seed=seed, learning_starts=LEARNING_STARTS)
+
+
+def epr(history_length: int) -> Callable[[Any, int], BaseAlgorithm]:
+    """
+    EPR with its defaults (CPU-sized: f and g 256x256, d = 64, n = 256) and a window of ``history_length`` steps.
+
+    :param history_length: L
+    """
+
+    def make(env: Any, seed: int) -> BaseAlgorithm:
+        return EPR("MlpPolicy", env, seed=seed, learning_starts=LEARNING_STARTS, history_length=history_length)
+
+    return make
+
+
+ENV_ID = "HopperNoVel-v5"
+# name -> algorithm factory
+RUNS: dict[str, Callable[[Any, int], BaseAlgorithm]] = {
+    "epr_L4": epr(4),
+    "sac": sac,
+    "epr_L1": epr(1),
+}
+DEFAULT_RUNS = ["epr_L4", "sac"]
+
+
+def run_one(name: str, seed: int, steps: int, eval_freq: int, eval_episodes: int) -> dict[str, Any]:
+    """
+    Train one run and evaluate it along the way.
+
+    :param name: key of :data:`RUNS`
+    :param seed: seed of the algorithm and of the training env (the eval env gets ``10_000 + seed``)
+    :param steps: env steps
+    :param eval_freq: evaluate every ``eval_freq`` steps
+    :param eval_episodes: episodes per evaluation
+    :return: the evaluation curve and the wall time
+    """
+    env = make_vec_env(ENV_ID, n_envs=1, seed=seed)
+    eval_env = make_vec_env(ENV_ID, n_envs=1, seed=10_000 + seed)
+    model = RUNS[name](env, seed)
+    callback = EvalCallback(
+        eval_env,
+        eval_freq=eval_freq,
+        n_eval_episodes=eval_episodes,
+        deterministic=True,
+        verbose=0,
+        log_path=tempfile.mkdtemp(),
+    )
+    start = time.perf_counter()
+    model.learn(steps, callback=callback)
+    wall = time.perf_counter() - start
+    returns = np.asarray(callback.evaluations_results).mean(axis=1)
+    return {
+        "run": name,
+        "env": ENV_ID,
+        "seed": seed,
+        "timesteps": [int(t) for t in callback.evaluations_timesteps],
+        "mean_returns": [float(r) for r in returns],
+        "wall_s": wall,
+    }
+
+
+def summarize(results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """
+    :param results: finished runs, keyed ``name@seed``
+    :return: one row per run name: seeds, mean/std of the last evaluation, mean of the best, mean wall time
+    """
+    rows = []
+    for name in RUNS:
+        done = [r for r in results.values() if r["run"] == name]
+        if not done:
+            continue
+        last = np.array([r["mean_returns"][-1] for r in done])
+        best = np.array([max(r["mean_returns"]) for r in done])
+        rows.append(
+            {
+                "run": name,
+                "seeds": sorted(r["seed"] for r in done),
+                "final_mean": float(last.mean()),
+                "final_std": float(last.std()),
+                "best_mean": float(best.mean()),
+                "wall_s_mean": float(np.mean([r["wall_s"] for r in done])),
+            }
+        )
+    return rows
+
+
+def plot(results: dict[str, dict[str, Any]], path: pathlib.Path) -> None:
+    """
+    Mean curve over seeds (min-max band) of every run name.
+
+    :param results: finished runs
+    :param path: PNG file
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name in RUNS:
+        runs = [r for r in results.values() if r["run"] == name]
+        if not runs:
+            continue
+        length = min(len(r["mean_returns"]) for r in runs)
+        curves = np.array([r["mean_returns"][:length] for r in runs])
+        steps = runs[0]["timesteps"][:length]
+        ax.plot(steps, curves.mean(0), label=f"{name} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+        ax.fill_between(steps, curves.min(0), curves.max(0), alpha=0.2)
+    ax.set_title(ENV_ID)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("mean deterministic return")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def write(path: pathlib.Path, results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    rows = summarize(results)
+    path.write_text(json.dumps({"env": ENV_ID, "summary": rows, "runs": results}, indent=1))
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--runs", nargs="*", default=DEFAULT_RUNS, choices=list(RUNS))
+    parser.add_argument("--seeds", nargs="*", type=int, default=[0])
+    parser.add_argument("--steps", type=int, default=50_000)
+    parser.add_argument("--eval-freq", type=int, default=5_000)
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "pomdp_learning.json")
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict[str, Any]] = json.loads(args.out.read_text())["runs"] if args.out.exists() else {}
+    config = {"steps": args.steps, "eval_freq": args.eval_freq, "eval_episodes": args.eval_episodes}
+    # seed-major order: one seed of every run first
+    for seed in args.seeds:
+        for name in args.runs:
+            key = f"{name}@{seed}"
+            if key in results and results[key].get("config") == config:
+                continue
+            print(f"running {key} ...", flush=True)
+            results[key] = {**run_one(name, seed, args.steps, args.eval_freq, args.eval_episodes), "config": config}
+            write(args.out, results)
+            plot(results, args.out.with_suffix(".png"))
+    rows = write(args.out, results)
+    print(f"\n{ENV_ID}, {args.steps} steps, last / best of deterministic evaluations ({args.eval_episodes} episodes each)")
+    print(f"{'run':10s} {'seeds':>9s} {'final mean':>11s} {'final std':>10s} {'best mean':>10s} {'wall s':>8s}")
+    for row in rows:
+        seeds = ",".join(str(s) for s in row["seeds"])
+        print(
+            f"{row['run']:10s} {seeds:>9s} {row['final_mean']:11.1f} {row['final_std']:10.1f} "
+            f"{row['best_mean']:10.1f} {row['wall_s_mean']:8.0f}"
+        )
+    if results:
+        plot(results, args.out.with_suffix(".png"))
+        print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
+
+
+if __name__ == "__main__":
+    main()
