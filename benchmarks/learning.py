@@ -73,7 +73,12 @@ def run_one(name: str, seed: int, steps: int, eval_freq: int, eval_episodes: int
     eval_env = make_vec_env(env_id, n_envs=1, seed=10_000 + seed, wrapper_class=wrapper)
     model = factory(env, seed)
     callback = EvalCallback(
-        eval_env, eval_freq=eval_freq, n_eval_episodes=eval_episodes, deterministic=True, verbose=0, log_path=tempfile.mkdtemp()
+        eval_env,
+        eval_freq=eval_freq,
+        n_eval_episodes=eval_episodes,
+        deterministic=True,
+        verbose=0,
+        log_path=tempfile.mkdtemp(),
     )
     start = time.perf_counter()
     model.learn(steps, callback=callback)

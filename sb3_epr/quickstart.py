@@ -25,9 +25,11 @@ def main() -> None:
 
     model = EPR("MlpPolicy", args.env, history_length=args.history_length, seed=args.seed, verbose=0)
     model.learn(args.steps, progress_bar=True)
-    mean, std = evaluate_policy(model, gym.make(args.env), n_eval_episodes=args.eval_episodes, deterministic=True)
+    mean, std = evaluate_policy(
+        model, gym.make(args.env), n_eval_episodes=args.eval_episodes, deterministic=True  # type: ignore[arg-type]
+    )
     model.save(args.out)
-    print(f"EPR on {args.env} after {args.steps} steps: mean return {mean:.1f} +/- {std:.1f} over {args.eval_episodes} episodes")
+    print(f"EPR on {args.env} after {args.steps} steps: mean return {mean:.1f} +/- {std:.1f} ({args.eval_episodes} episodes)")
     print(f"saved the model to {args.out.with_suffix('.zip').resolve()}")
 
 

@@ -2,7 +2,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import pytest  # noqa: E402
+import pytest
 
 # Small sizes for every EPR built in the tests: a few hundred steps run in seconds on 2 cores
 SMALL = dict(

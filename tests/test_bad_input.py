@@ -9,7 +9,7 @@ from sb3_epr import EPR
 
 
 def test_discrete_action_space_is_refused():
-    with pytest.raises(TypeError, match="continuous control.*Box action space"):
+    with pytest.raises(TypeError, match=r"continuous control.*Box action space"):
         EPR("MlpPolicy", "CartPole-v1")
 
 
@@ -51,7 +51,7 @@ def test_predict_state_from_other_history_length(small_kwargs):
     long = EPR("MlpPolicy", "Pendulum-v1", history_length=4, **small_kwargs)
     obs = np.zeros(3, dtype=np.float32)
     _, state = short.predict(obs)
-    with pytest.raises(ValueError, match="windows of length 2.*history_length=4"):
+    with pytest.raises(ValueError, match=r"windows of length 2.*history_length=4"):
         long.predict(obs, state=state, episode_start=np.array([False]))
     with pytest.raises(ValueError, match="HistoryState"):
         long.predict(obs, state=np.zeros(3), episode_start=np.array([False]))
@@ -90,7 +90,7 @@ class NaNAfter(gym.Wrapper):
 @pytest.mark.parametrize("where, what", [("obs", "observation"), ("reward", "reward")])
 def test_nan_from_the_env_is_refused(small_kwargs, where, what):
     model = EPR("MlpPolicy", NaNAfter(gym.make("Pendulum-v1"), where), **small_kwargs)
-    with pytest.raises(ValueError, match=f"{what}.*NaN or inf"):
+    with pytest.raises(ValueError, match=rf"{what}.*NaN or inf"):
         model.learn(100)
     assert model.replay_buffer.size() == 29  # nothing non-finite was stored
     for param in model.policy.parameters():

@@ -117,7 +117,7 @@ def test_windows_match_brute_force(n_envs, length, capacity, n_steps, optimize, 
 
 @pytest.mark.parametrize("optimize", [False, True])
 def test_random_sampling_only_returns_stored_steps(optimize):
-    records, feeds = simulate(2, 25, [[4, 3], [6]], [[True], [False]])
+    _, feeds = simulate(2, 25, [[4, 3], [6]], [[True], [False]])
     buffer = HistoryReplayBuffer(20, OBS_SPACE, ACTION_SPACE, "cpu", n_envs=2, optimize_memory_usage=optimize,
                                  history_length=3)
     for feed in feeds:
@@ -168,9 +168,9 @@ def test_dict_buffer_stores_images_once_as_uint8():
 def test_non_finite_data_is_refused(bad):
     buffer = HistoryReplayBuffer(10, OBS_SPACE, ACTION_SPACE, "cpu")
     obs = np.zeros((1, 2), np.float32)
-    with pytest.raises(ValueError, match="reward.*NaN or inf"):
+    with pytest.raises(ValueError, match=r"reward.*NaN or inf"):
         buffer.add(obs, obs, np.zeros((1, 2)), np.array([bad]), np.array([False]), [{}])
-    with pytest.raises(ValueError, match="next observation.*NaN or inf"):
+    with pytest.raises(ValueError, match=r"next observation.*NaN or inf"):
         buffer.add(obs, np.full((1, 2), bad, np.float32), np.zeros((1, 2)), np.zeros(1), np.array([False]), [{}])
     assert buffer.size() == 0
 

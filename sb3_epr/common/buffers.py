@@ -229,7 +229,9 @@ class HistoryReplayBuffer(ReplayBuffer):
         mask = offsets[None, :] <= max_back[:, None]
         return positions, mask
 
-    def _gather_obs(self, positions: np.ndarray, env_inds: np.ndarray, mask: np.ndarray, env: VecNormalize | None) -> ObsArrays:
+    def _gather_obs(
+        self, positions: np.ndarray, env_inds: np.ndarray, mask: np.ndarray, env: VecNormalize | None
+    ) -> ObsArrays:
         out = {}
         for key, array in self.observations.items():
             values = array[positions, env_inds[:, None]]

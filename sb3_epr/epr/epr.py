@@ -32,13 +32,21 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.sac.policies import Actor
 from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_learning_rate
 from torch import nn
 from torch.nn import functional as F
 
 from sb3_epr.common.buffers import DictHistoryReplayBuffer, HistoryReplayBuffer
 from sb3_epr.common.history import HistoryState, HistoryWindow
-from sb3_epr.epr.policies import CnnPolicy, EPRPolicy, MlpPolicy, MultiInputPolicy, representation_loss
+from sb3_epr.epr.policies import (
+    CnnPolicy,
+    EPRPolicy,
+    MlpPolicy,
+    MultiInputPolicy,
+    RandomFeatureCritic,
+    representation_loss,
+)
 
 SelfEPR = TypeVar("SelfEPR", bound="EPR")
 
@@ -147,6 +155,9 @@ class EPR(OffPolicyAlgorithm):
     }
     policy: EPRPolicy
     replay_buffer: HistoryReplayBuffer
+    actor: Actor
+    critic: RandomFeatureCritic
+    critic_target: RandomFeatureCritic
 
     def __init__(
         self,
@@ -310,7 +321,7 @@ class EPR(OffPolicyAlgorithm):
         self._create_aliases()
         self.model_lr_schedule = FloatSchedule(self.model_learning_rate)
         if self.target_entropy == "auto":
-            self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr]
+            self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr,arg-type]
         else:
             self.target_entropy = float(self.target_entropy)
 
@@ -436,7 +447,7 @@ class EPR(OffPolicyAlgorithm):
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         self.policy.set_training_mode(True)
-        optimizers = [self.actor.optimizer, self.policy.critic_optimizer]
+        optimizers: list[th.optim.Optimizer] = [self.actor.optimizer, self.policy.critic_optimizer]
         if self.ent_coef_optimizer is not None:
             optimizers.append(self.ent_coef_optimizer)
         self._update_learning_rate(optimizers)
@@ -470,7 +481,8 @@ class EPR(OffPolicyAlgorithm):
             log_prob = log_prob.reshape(-1, 1)
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
                 ent_coef = th.exp(self.log_ent_coef.detach())
-                ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+                target_entropy = float(self.target_entropy)
+                ent_coef_loss = -(self.log_ent_coef * (log_prob + target_entropy).detach()).mean()
                 logs["ent_coef_loss"].append(ent_coef_loss.detach())
                 self.ent_coef_optimizer.zero_grad()
                 ent_coef_loss.backward()

@@ -170,6 +170,11 @@ class EPRPolicy(BasePolicy):
     """
 
     actor: Actor
+    critic: RandomFeatureCritic
+    critic_target: RandomFeatureCritic
+    random_directions: th.Tensor
+    model_optimizer: th.optim.Optimizer
+    critic_optimizer: th.optim.Optimizer
 
     def __init__(
         self,
@@ -270,7 +275,7 @@ class EPRPolicy(BasePolicy):
         history_space = spaces.Box(-np.inf, np.inf, shape=(self.history_dim,), dtype=np.float32)
         self.actor = Actor(
             history_space,
-            self.action_space,
+            self.action_space,  # type: ignore[arg-type]
             net_arch=list(self.net_arch["pi"]),
             features_extractor=FlattenExtractor(history_space),
             features_dim=self.history_dim,
@@ -288,9 +293,10 @@ class EPRPolicy(BasePolicy):
             *self.history_encoder.parameters(),
             *self.observation_encoder.parameters(),
         ]
-        self.model_optimizer = self.optimizer_class(model_params, lr=model_lr, **self.optimizer_kwargs)
-        self.critic_optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
-        self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        optimizer = self.optimizer_class
+        self.model_optimizer = optimizer(model_params, lr=model_lr, **self.optimizer_kwargs)  # type: ignore[call-arg]
+        self.critic_optimizer = optimizer(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+        self.actor.optimizer = optimizer(self.actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
         self.critic_target.train(False)
         self.history_encoder_target.train(False)
 
@@ -336,7 +342,9 @@ class EPRPolicy(BasePolicy):
         """
         batch, length = history_mask.shape
         if isinstance(observations, dict):
-            flat_obs: PyTorchObs = {key: value.reshape(batch * length, *value.shape[2:]) for key, value in observations.items()}
+            flat_obs: PyTorchObs = {
+                key: value.reshape(batch * length, *value.shape[2:]) for key, value in observations.items()
+            }
         else:
             flat_obs = observations.reshape(batch * length, *observations.shape[2:])
         features = self.step_features(flat_obs).view(batch, length, -1) * history_mask.unsqueeze(-1)
@@ -417,14 +425,16 @@ class EPRPolicy(BasePolicy):
         """Actions in [-1, 1] (as stored in the buffer) for every env of ``window``."""
         with th.no_grad():
             return self._predict(self.window_tensors(window), deterministic).cpu().numpy().reshape(
-                (-1, *self.action_space.shape)  # type: ignore[misc]
+                (-1, *self.action_space.shape)  # type: ignore[misc,arg-type]
             )
 
     def _prepare_observation(self, observation: np.ndarray | dict[str, np.ndarray]) -> tuple[Any, bool, int]:
         """Check the shape, transpose images like SB3 does, and return ``(batched obs, vectorized, n_envs)``."""
         if isinstance(observation, dict):
             assert isinstance(self.observation_space, spaces.Dict)
-            obs: Any = {key: maybe_transpose(np.asarray(value), self.observation_space[key]) for key, value in observation.items()}
+            obs: Any = {
+                key: maybe_transpose(np.asarray(value), self.observation_space[key]) for key, value in observation.items()
+            }
             missing = set(self.observation_space.spaces) - set(obs)
             if missing:
                 raise ValueError(f"The observation dict lacks the keys {sorted(missing)} of the observation space")
@@ -434,10 +444,11 @@ class EPRPolicy(BasePolicy):
             obs = maybe_transpose(np.asarray(observation), self.observation_space)
         vectorized = is_vectorized_observation(obs, self.observation_space)  # raises a clear ValueError on bad shapes
         if isinstance(obs, dict):
-            obs = {key: value.reshape((-1, *self.observation_space[key].shape)) for key, value in obs.items()}  # type: ignore[index]
+            space: Any = self.observation_space
+            obs = {key: value.reshape((-1, *space[key].shape)) for key, value in obs.items()}
             n_envs = next(iter(obs.values())).shape[0]
         else:
-            obs = obs.reshape((-1, *self.observation_space.shape))  # type: ignore[misc]
+            obs = obs.reshape((-1, *self.observation_space.shape))  # type: ignore[misc,arg-type]
             n_envs = obs.shape[0]
         return obs, vectorized, n_envs
 
@@ -500,11 +511,11 @@ class CnnPolicy(EPRPolicy):
     """EPRPolicy with SB3's NatureCNN applied to each image of the window (shared weights)."""
 
     def __init__(self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN, **kwargs: Any):
-        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)  # type: ignore[misc]
 
 
 class MultiInputPolicy(EPRPolicy):
     """EPRPolicy with SB3's CombinedExtractor (a CNN per image key, flatten otherwise) for Dict observations."""
 
     def __init__(self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor, **kwargs: Any):
-        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)  # type: ignore[misc]
