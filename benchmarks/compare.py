@@ -1,0 +1,480 @@
+"""
+Benchmark grid: algorithms x envs x seeds on Ray, every run an rl-zoo3 training run, summarised with rliable.
+
+    python benchmarks/compare.py                                         # the default (small, CPU) grid
+    python benchmarks/compare.py --envs HalfCheetahNoVel-v5 --steps 200000 --seeds 0 1 2 3 \\
+        --eval-freq 5000 --eval-episodes 10 --epr-config zoo_configs/epr_paper.yml --gpus-per-run 0.25
+    python benchmarks/compare.py --address auto                          # on a running Ray cluster
+
+Algorithms (``--algos``): EPR (``zoo_configs/epr.yml``); SB3 SAC; sb3-contrib TQC and CrossQ; SAC on rl-zoo3's
+``HistoryWrapper`` (the paper's "MLP history" baseline) and sb3-contrib RecurrentPPO, both on POMDP ids only
+(``*NoVel*``, ``*-pomdp-*``). The peers' hyper-parameters are in ``zoo_configs/benchmark/<algo>.yml`` (rl-zoo3's
+own entries where it has one).
+
+Each run is ``python -m sb3_epr.zoo train --algo A --env E --seed S -n STEPS --eval-freq N --eval-episodes K``,
+executed inside a Ray task (one CPU each, ``--gpus-per-run`` GPUs): the evaluation protocol is rl-zoo3's
+EvalCallback, deterministic, every N steps over K episodes, identical for every algorithm. ``ray.init()`` starts a
+local Ray instance (``--num-cpus`` parallel runs) unless ``--address`` names a cluster (or ``RAY_ADDRESS`` is set).
+
+A finished run is stored as ``<out>/runs/<algo>__<env>__<seed>.json`` and is not recomputed (same steps and
+protocol); an interrupted run starts over. The summary uses rliable: for each (env, algorithm) the IQM of the
+seeds' scores with a 95% stratified bootstrap confidence interval; the aggregate IQM, median, mean and optimality
+gap over envs of min-max normalised scores; and the probability of improvement of EPR over each peer on their
+shared envs. A run's score is its mean deterministic return over its last ``--final-evals`` evaluations (the paper
+averages the last 4). It writes ``<out>/compare.json``, ``<out>/compare.md`` (the table), and PNGs: learning curves
+(IQM over seeds, 95% CI), aggregate metrics and probability of improvement. ``--readme README.md`` copies the table
+into the README between ``<!-- compare:start -->`` and ``<!-- compare:end -->``.
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results" / "compare"
+CONFIGS = ROOT / "zoo_configs"
+README_START, README_END = "<!-- compare:start -->", "<!-- compare:end -->"
+
+
+@dataclass(frozen=True)
+class AlgoSpec:
+    """
+    One algorithm of the grid.
+
+    :param zoo_algo: the rl-zoo3 ``--algo`` name
+    :param config: the rl-zoo3 ``--conf-file``
+    :param label: name in tables and plots
+    :param pomdp_only: run it on POMDP env ids only
+    """
+
+    zoo_algo: str
+    config: pathlib.Path
+    label: str
+    pomdp_only: bool = False
+
+
+ALGOS: dict[str, AlgoSpec] = {
+    "epr": AlgoSpec("epr", CONFIGS / "epr.yml", "EPR"),
+    "sac": AlgoSpec("sac", CONFIGS / "benchmark" / "sac.yml", "SAC"),
+    "tqc": AlgoSpec("tqc", CONFIGS / "benchmark" / "tqc.yml", "TQC"),
+    "crossq": AlgoSpec("crossq", CONFIGS / "benchmark" / "crossq.yml", "CrossQ"),
+    "sac_history": AlgoSpec("sac", CONFIGS / "benchmark" / "sac_history.yml", "SAC+history", pomdp_only=True),
+    "recurrent_ppo": AlgoSpec("ppo_lstm", CONFIGS / "benchmark" / "ppo_lstm.yml", "RecurrentPPO", pomdp_only=True),
+}
+
+
+def is_pomdp(env_id: str) -> bool:
+    """Whether ``env_id`` is one of the partially observed ids (masked velocities)."""
+    return "NoVel" in env_id or "-pomdp" in env_id
+
+
+def run_key(algo: str, env_id: str, seed: int) -> str:
+    """File-name key of one run."""
+    return f"{algo}__{env_id}__{seed}"
+
+
+def grid(algos: list[str], envs: list[str], seeds: list[int]) -> list[tuple[str, str, int]]:
+    """The (algo, env, seed) runs of the grid (POMDP-only algorithms skip the fully observed envs)."""
+    return [
+        (algo, env_id, seed)
+        for env_id in envs
+        for algo in algos
+        if is_pomdp(env_id) or not ALGOS[algo].pomdp_only
+        for seed in seeds
+    ]
+
+
+def zoo_arguments(spec: dict[str, Any], log_folder: str) -> list[str]:
+    """The ``python -m sb3_epr.zoo`` arguments of one run (the same for the grid and for a run by hand)."""
+    algo = ALGOS[spec["algo"]]
+    config = spec["epr_config"] if spec["algo"] == "epr" else str(algo.config)
+    arguments = [
+        "train",
+        "--algo",
+        algo.zoo_algo,
+        "--env",
+        spec["env"],
+        "--seed",
+        str(spec["seed"]),
+        "-n",
+        str(spec["steps"]),
+        "--eval-freq",
+        str(spec["eval_freq"]),
+        "--eval-episodes",
+        str(spec["eval_episodes"]),
+        "--conf-file",
+        config,
+        "-f",
+        log_folder,
+        "--num-threads",
+        str(spec["threads"]),
+        "--device",
+        spec["device"],
+        "--verbose",
+        "0",
+    ]
+    return arguments + (["-params", *spec["params"]] if spec.get("params") else [])
+
+
+def read_evaluations(log_folder: str, spec: dict[str, Any]) -> dict[str, Any]:
+    """The learning curve that rl-zoo3's EvalCallback wrote (``evaluations.npz``) for one run."""
+    algo = ALGOS[spec["algo"]].zoo_algo
+    path = pathlib.Path(log_folder) / algo / f"{spec['env']}_1" / "evaluations.npz"
+    data = np.load(path)
+    returns = data["results"].mean(axis=1)
+    return {"timesteps": [int(t) for t in data["timesteps"]], "mean_returns": [float(r) for r in returns]}
+
+
+def run_one(spec: dict[str, Any]) -> dict[str, Any]:
+    """
+    Train one run through the rl-zoo3 launcher and return its learning curve (this is the Ray task).
+
+    :param spec: algo, env, seed, steps, eval_freq, eval_episodes, threads, device, epr_config, log_root
+    :return: the spec plus ``timesteps``, ``mean_returns``, ``wall_s`` and the host name
+    """
+    import torch as th
+
+    from sb3_epr import zoo
+
+    th.set_num_threads(spec["threads"])
+    log_folder = str(pathlib.Path(spec["log_root"]) / run_key(spec["algo"], spec["env"], spec["seed"]))
+    shutil.rmtree(log_folder, ignore_errors=True)  # an interrupted run starts over (run id 1)
+    start = time.perf_counter()
+    zoo.main(zoo_arguments(spec, log_folder))
+    wall = time.perf_counter() - start
+    return {**spec, **read_evaluations(log_folder, spec), "wall_s": wall, "host": platform.node()}
+
+
+def protocol(spec: dict[str, Any]) -> dict[str, Any]:
+    """What a stored run must match to be reused."""
+    keys = ("algo", "env", "seed", "steps", "eval_freq", "eval_episodes", "epr_config", "params")
+    return {key: spec.get(key) for key in keys}
+
+
+def run_grid(specs: list[dict[str, Any]], out: pathlib.Path, args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    """
+    Run the missing runs of ``specs`` on Ray and return every run's result (stored and new).
+
+    :param specs: the runs of the grid
+    :param out: the results folder (``out/runs/*.json``)
+    :param args: the command-line arguments (Ray address, CPUs, GPUs per run)
+    :return: run key -> result
+    """
+    runs_dir = out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict[str, Any]] = {}
+    todo = []
+    for spec in specs:
+        key = run_key(spec["algo"], spec["env"], spec["seed"])
+        path = runs_dir / f"{key}.json"
+        if path.exists():
+            stored = json.loads(path.read_text())
+            if protocol(stored) == protocol(spec):
+                results[key] = stored
+                continue
+        todo.append(spec)
+    print(f"{len(specs)} runs in the grid, {len(results)} already done, {len(todo)} to run", flush=True)
+    if not todo:
+        return results
+
+    import ray
+
+    address = args.address or os.environ.get("RAY_ADDRESS")
+    init_kwargs: dict[str, Any] = dict(include_dashboard=False, log_to_driver=args.verbose)
+    if address:
+        init_kwargs["address"] = address
+        if args.ship_code:
+            init_kwargs["runtime_env"] = {
+                "working_dir": str(ROOT),
+                "excludes": [".venv", ".git", "benchmarks/results", "logs"],
+            }
+    else:
+        init_kwargs.update(num_cpus=args.num_cpus, num_gpus=args.num_gpus)
+    ray.init(**init_kwargs)
+    try:
+        task = ray.remote(run_one).options(num_cpus=1, num_gpus=args.gpus_per_run, max_retries=0)
+        pending = {task.remote(spec): spec for spec in todo}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            spec = pending.pop(done[0])
+            key = run_key(spec["algo"], spec["env"], spec["seed"])
+            try:
+                result = ray.get(done[0])
+            except Exception as error:  # a failed run is reported, the others go on
+                print(f"FAILED {key}: {error}", flush=True)
+                continue
+            (runs_dir / f"{key}.json").write_text(json.dumps(result, indent=1))
+            results[key] = result
+            print(f"done {key}: final {result['mean_returns'][-1]:.1f} in {result['wall_s']:.0f} s", flush=True)
+    finally:
+        ray.shutdown()
+    return results
+
+
+def final_score(result: dict[str, Any], final_evals: int) -> float:
+    """A run's score: its mean return over its last ``final_evals`` evaluations."""
+    return float(np.mean(result["mean_returns"][-final_evals:]))
+
+
+def summarize(
+    results: dict[str, dict[str, Any]], algos: list[str], envs: list[str], seeds: list[int], final_evals: int, reps: int
+) -> dict[str, Any]:
+    """
+    rliable summary: per-env IQM with 95% stratified bootstrap CIs, aggregate metrics on min-max normalised
+    scores, and the probability of improvement of EPR over each peer.
+
+    :return: a JSON-able dict (``per_env``, ``aggregate``, ``probability_of_improvement``, ``scores``)
+    """
+    from rliable import library as rly
+    from rliable import metrics
+
+    # scores[algo][env]: one score per seed (only complete (algo, env) cells, same seeds)
+    scores: dict[str, dict[str, np.ndarray]] = {}
+    for algo in algos:
+        for env_id in envs:
+            cell = [results.get(run_key(algo, env_id, seed)) for seed in seeds]
+            if all(r is not None for r in cell):
+                scores.setdefault(algo, {})[env_id] = np.array([final_score(r, final_evals) for r in cell])  # type: ignore[arg-type]
+
+    def iqm(x: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_iqm(x)])
+
+    per_env: dict[str, dict[str, Any]] = {}
+    for env_id in envs:
+        cells = {ALGOS[a].label: s[env_id][:, None] for a, s in scores.items() if env_id in s}
+        if not cells:
+            continue
+        point, interval = rly.get_interval_estimates(cells, iqm, reps=reps)
+        per_env[env_id] = {
+            label: {"iqm": float(point[label][0]), "ci": [float(v) for v in interval[label][:, 0]], "n": len(cells[label])}
+            for label in cells
+        }
+
+    # Aggregate over envs on scores normalised to [0, 1] by the min and max score of all runs on that env
+    bounds = {}
+    for env_id in envs:
+        values = np.concatenate([s[env_id] for s in scores.values() if env_id in s] or [np.zeros(1)])
+        bounds[env_id] = (float(values.min()), float(values.max()))
+    aggregate_matrices = {}
+    for algo, cells in scores.items():
+        columns = [
+            (cells[e] - bounds[e][0]) / max(bounds[e][1] - bounds[e][0], 1e-8) for e in envs if e in cells
+        ]  # (n_seeds,) each
+        aggregate_matrices[ALGOS[algo].label] = np.stack(columns, axis=1)
+
+    def aggregate(x: np.ndarray) -> np.ndarray:
+        return np.array(
+            [
+                metrics.aggregate_median(x),
+                metrics.aggregate_iqm(x),
+                metrics.aggregate_mean(x),
+                metrics.aggregate_optimality_gap(x),
+            ]
+        )
+
+    aggregate_summary: dict[str, Any] = {}
+    if aggregate_matrices:
+        point, interval = rly.get_interval_estimates(aggregate_matrices, aggregate, reps=reps)
+        for label, matrix in aggregate_matrices.items():
+            aggregate_summary[label] = {
+                name: {"value": float(point[label][i]), "ci": [float(v) for v in interval[label][:, i]]}
+                for i, name in enumerate(["median", "iqm", "mean", "optimality_gap"])
+            }
+            aggregate_summary[label]["n_envs"] = int(matrix.shape[1])
+
+    # Probability of improvement of EPR over each peer, on the envs they share (raw scores)
+    poi: dict[str, Any] = {}
+    if "epr" in scores:
+        pairs = {}
+        for algo, cells in scores.items():
+            shared = [e for e in envs if e in cells and e in scores["epr"]]
+            if algo == "epr" or not shared:
+                continue
+            pair = f"{ALGOS['epr'].label},{ALGOS[algo].label}"
+            pairs[pair] = (np.stack([scores["epr"][e] for e in shared], 1), np.stack([cells[e] for e in shared], 1))
+        if pairs:
+            point, interval = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps)
+            poi = {pair: {"value": float(point[pair]), "ci": [float(v) for v in interval[pair][:, 0]]} for pair in pairs}
+
+    return {
+        "per_env": per_env,
+        "aggregate": aggregate_summary,
+        "probability_of_improvement": poi,
+        "normalisation_bounds": bounds,
+        "scores": {ALGOS[a].label: {e: s.tolist() for e, s in cells.items()} for a, cells in scores.items()},
+    }
+
+
+def markdown(summary: dict[str, Any], envs: list[str], labels: list[str], header: str) -> str:
+    """The results table in Markdown."""
+    envs = [e for e in envs if e in summary["per_env"]]
+    lines = [header, "", "| algorithm | " + " | ".join(envs) + " | aggregate IQM (normalised) | P(EPR > algo) |"]
+    lines.append("|---" * (len(envs) + 3) + "|")
+    for label in labels:
+        cells = []
+        for env_id in envs:
+            cell = summary["per_env"][env_id].get(label)
+            cells.append("—" if cell is None else f"{cell['iqm']:.1f} [{cell['ci'][0]:.1f}, {cell['ci'][1]:.1f}]")
+        agg = summary["aggregate"].get(label)
+        agg_text = "—" if agg is None else f"{agg['iqm']['value']:.2f} [{agg['iqm']['ci'][0]:.2f}, {agg['iqm']['ci'][1]:.2f}]"
+        agg_text += "" if agg is None else f" ({agg['n_envs']} env{'s' if agg['n_envs'] > 1 else ''})"
+        poi = summary["probability_of_improvement"].get(f"EPR,{label}")
+        poi_text = "—" if poi is None else f"{poi['value']:.2f} [{poi['ci'][0]:.2f}, {poi['ci'][1]:.2f}]"
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {agg_text} | {poi_text} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(
+    results: dict[str, dict[str, Any]], summary: dict[str, Any], algos: list[str], envs: list[str], seeds: list[int],
+    out: pathlib.Path, reps: int
+) -> list[pathlib.Path]:
+    """Learning curves (IQM over seeds, 95% CI), aggregate metrics and probability of improvement, as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from rliable import library as rly
+    from rliable import metrics, plot_utils
+
+    paths = []
+    fig, axes = plt.subplots(1, len(envs), figsize=(5.5 * len(envs), 4), squeeze=False)
+    for ax, env_id in zip(axes[0], envs, strict=True):
+        for algo in algos:
+            cell = [results.get(run_key(algo, env_id, seed)) for seed in seeds]
+            if not all(cell):
+                continue
+            length = min(len(r["mean_returns"]) for r in cell)  # type: ignore[index]
+            curves = np.array([r["mean_returns"][:length] for r in cell])[:, None, :]  # type: ignore[index]
+            steps = np.array(cell[0]["timesteps"][:length])  # type: ignore[index]
+            point, interval = rly.get_interval_estimates(
+                {algo: curves}, lambda x: np.array([metrics.aggregate_iqm(x[..., t]) for t in range(x.shape[-1])]), reps=reps
+            )
+            ax.plot(steps, point[algo], label=f"{ALGOS[algo].label} ({len(seeds)} seeds)")
+            ax.fill_between(steps, interval[algo][0], interval[algo][1], alpha=0.2)
+        ax.set_title(env_id)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("IQM deterministic return")
+        ax.legend(fontsize="small")
+    fig.tight_layout()
+    paths.append(out / "learning_curves.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    if summary["aggregate"]:
+        names = ["median", "iqm", "mean", "optimality_gap"]
+        labels = list(summary["aggregate"])
+        point = {label: np.array([summary["aggregate"][label][n]["value"] for n in names]) for label in labels}
+        interval = {label: np.array([summary["aggregate"][label][n]["ci"] for n in names]).T for label in labels}
+        fig, _ = plot_utils.plot_interval_estimates(
+            point, interval, metric_names=["Median", "IQM", "Mean", "Optimality Gap"], algorithms=labels,
+            xlabel="min-max normalised score", subfigure_width=3.4, row_height=0.5,
+        )
+        paths.append(out / "aggregate.png")
+        fig.savefig(paths[-1], dpi=100, bbox_inches="tight")
+        plt.close(fig)
+    if summary["probability_of_improvement"]:
+        poi = summary["probability_of_improvement"]
+        ax = plot_utils.plot_probability_of_improvement(
+            {pair: value["value"] for pair, value in poi.items()},
+            {pair: np.array(value["ci"]) for pair, value in poi.items()},
+            figsize=(4, 0.6 + 0.5 * len(poi)),
+        )
+        paths.append(out / "probability_of_improvement.png")
+        ax.figure.savefig(paths[-1], dpi=100, bbox_inches="tight")
+        plt.close(ax.figure)
+    return paths
+
+
+def update_readme(readme: pathlib.Path, table: str) -> None:
+    """Replace the text between the compare markers of ``readme`` by ``table``."""
+    text = readme.read_text()
+    start, end = text.find(README_START), text.find(README_END)
+    if start < 0 or end < start:
+        raise ValueError(f"{readme} has no {README_START} ... {README_END} block")
+    readme.write_text(text[: start + len(README_START)] + "\n" + table + text[end:])
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
+    parser.add_argument("--envs", nargs="+", default=["Pendulum-v1", "PendulumNoVel-v1"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    parser.add_argument("--steps", type=int, default=5000, help="env steps per run (rl-zoo3's -n)")
+    parser.add_argument("--eval-freq", type=int, default=500, help="evaluate every N env steps")
+    parser.add_argument("--eval-episodes", type=int, default=5, help="K deterministic episodes per evaluation")
+    parser.add_argument("--final-evals", type=int, default=4, help="a run's score averages its last evaluations")
+    parser.add_argument("--epr-config", default=str(CONFIGS / "epr.yml"), help="EPR's rl-zoo3 config")
+    parser.add_argument("--params", nargs="*", default=[], help="rl-zoo3 -params overrides for every run")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--device", default="auto", help="torch device of each run (auto: cuda if available)")
+    parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local instance)")
+    parser.add_argument("--num-cpus", type=int, default=None, help="local Ray: parallel runs (default: all cores)")
+    parser.add_argument("--num-gpus", type=int, default=None, help="local Ray: GPUs to use (default: detected)")
+    parser.add_argument("--gpus-per-run", type=float, default=0.0, help="GPU share of each run (e.g. 0.25)")
+    parser.add_argument("--ship-code", action="store_true", help="cluster: upload this checkout as Ray working_dir")
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
+    parser.add_argument("--out", type=pathlib.Path, default=RESULTS, help="results folder")
+    parser.add_argument("--readme", type=pathlib.Path, default=None, help="copy the table into this README")
+    parser.add_argument("--verbose", action="store_true", help="show the runs' output")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    start = time.perf_counter()
+    out: pathlib.Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    log_root = out / "logs"
+    base = dict(
+        steps=args.steps,
+        eval_freq=args.eval_freq,
+        eval_episodes=args.eval_episodes,
+        epr_config=str(pathlib.Path(args.epr_config).resolve()),
+        params=list(args.params),
+        threads=args.threads,
+        device=args.device,
+        log_root=str(log_root.resolve()),
+    )
+    specs = [dict(algo=a, env=e, seed=s, **base) for a, e, s in grid(args.algos, args.envs, args.seeds)]
+    results = run_grid(specs, out, args)
+    grid_wall = time.perf_counter() - start
+    results = {k: v for k, v in results.items() if k in {run_key(s["algo"], s["env"], s["seed"]) for s in specs}}
+
+    summary = summarize(results, args.algos, args.envs, args.seeds, args.final_evals, args.reps)
+    labels = [ALGOS[a].label for a in args.algos]
+    header = (
+        f"IQM over {len(args.seeds)} seeds [95% stratified bootstrap CI] of the mean deterministic return of the last "
+        f"{args.final_evals} evaluations ({args.eval_episodes} episodes every {args.eval_freq} steps), after "
+        f"{args.steps} env steps. Command: `python benchmarks/compare.py {' '.join(argv if argv is not None else sys.argv[1:])}`."
+    )
+    table = markdown(summary, args.envs, labels, header)
+    (out / "compare.md").write_text(table)
+    paths = plot(results, summary, args.algos, args.envs, args.seeds, out, args.reps)
+    total_wall = time.perf_counter() - start
+    report = {
+        "config": {k: v for k, v in vars(args).items() if k not in ("out", "readme")},
+        "summary": summary,
+        "runs": results,
+        "wall_s": {"grid": grid_wall, "total": total_wall, "runs_sum": float(sum(r["wall_s"] for r in results.values()))},
+    }
+    (out / "compare.json").write_text(json.dumps(report, indent=1, default=str))
+    if args.readme is not None:
+        update_readme(args.readme, table)
+    print()
+    print(table)
+    print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}, " + ", ".join(str(p) for p in paths))
+    print(f"wall time: grid {grid_wall:.1f} s, total {total_wall:.1f} s")
+    return report
+
+
+if __name__ == "__main__":
+    main()
