@@ -225,6 +225,26 @@ def final_score(result: dict[str, Any], final_evals: int) -> float:
     return float(np.mean(result["mean_returns"][-final_evals:]))
 
 
+def probability_of_improvement(scores: dict[str, dict[str, np.ndarray]], envs: list[str], reps: int) -> dict[str, Any]:
+    """P(EPR > peer) with 95% stratified bootstrap CIs, for each peer, on the envs they share (raw scores)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    if "epr" not in scores:
+        return {}
+    pairs = {}
+    for algo, cells in scores.items():
+        shared = [e for e in envs if e in cells and e in scores["epr"]]
+        if algo == "epr" or not shared:
+            continue
+        pair = f"{ALGOS['epr'].label},{ALGOS[algo].label}"
+        pairs[pair] = (np.stack([scores["epr"][e] for e in shared], 1), np.stack([cells[e] for e in shared], 1))
+    if not pairs:
+        return {}
+    point, interval = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps)
+    return {pair: {"value": float(point[pair]), "ci": [float(v) for v in interval[pair][:, 0]]} for pair in pairs}
+
+
 def summarize(
     results: dict[str, dict[str, Any]], algos: list[str], envs: list[str], seeds: list[int], final_evals: int, reps: int
 ) -> dict[str, Any]:
@@ -291,19 +311,7 @@ def summarize(
             }
             aggregate_summary[label]["n_envs"] = int(matrix.shape[1])
 
-    # Probability of improvement of EPR over each peer, on the envs they share (raw scores)
-    poi: dict[str, Any] = {}
-    if "epr" in scores:
-        pairs = {}
-        for algo, cells in scores.items():
-            shared = [e for e in envs if e in cells and e in scores["epr"]]
-            if algo == "epr" or not shared:
-                continue
-            pair = f"{ALGOS['epr'].label},{ALGOS[algo].label}"
-            pairs[pair] = (np.stack([scores["epr"][e] for e in shared], 1), np.stack([cells[e] for e in shared], 1))
-        if pairs:
-            point, interval = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps)
-            poi = {pair: {"value": float(point[pair]), "ci": [float(v) for v in interval[pair][:, 0]]} for pair in pairs}
+    poi = probability_of_improvement(scores, envs, reps)
 
     return {
         "per_env": per_env,
@@ -334,8 +342,13 @@ def markdown(summary: dict[str, Any], envs: list[str], labels: list[str], header
 
 
 def plot(
-    results: dict[str, dict[str, Any]], summary: dict[str, Any], algos: list[str], envs: list[str], seeds: list[int],
-    out: pathlib.Path, reps: int
+    results: dict[str, dict[str, Any]],
+    summary: dict[str, Any],
+    algos: list[str],
+    envs: list[str],
+    seeds: list[int],
+    out: pathlib.Path,
+    reps: int,
 ) -> list[pathlib.Path]:
     """Learning curves (IQM over seeds, 95% CI), aggregate metrics and probability of improvement, as PNG."""
     import matplotlib
@@ -375,8 +388,13 @@ def plot(
         point = {label: np.array([summary["aggregate"][label][n]["value"] for n in names]) for label in labels}
         interval = {label: np.array([summary["aggregate"][label][n]["ci"] for n in names]).T for label in labels}
         fig, _ = plot_utils.plot_interval_estimates(
-            point, interval, metric_names=["Median", "IQM", "Mean", "Optimality Gap"], algorithms=labels,
-            xlabel="min-max normalised score", subfigure_width=3.4, row_height=0.5,
+            point,
+            interval,
+            metric_names=["Median", "IQM", "Mean", "Optimality Gap"],
+            algorithms=labels,
+            xlabel="min-max normalised score",
+            subfigure_width=3.4,
+            row_height=0.5,
         )
         paths.append(out / "aggregate.png")
         fig.savefig(paths[-1], dpi=100, bbox_inches="tight")
@@ -451,10 +469,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     summary = summarize(results, args.algos, args.envs, args.seeds, args.final_evals, args.reps)
     labels = [ALGOS[a].label for a in args.algos]
+    command = " ".join(argv if argv is not None else sys.argv[1:])
     header = (
         f"IQM over {len(args.seeds)} seeds [95% stratified bootstrap CI] of the mean deterministic return of the last "
         f"{args.final_evals} evaluations ({args.eval_episodes} episodes every {args.eval_freq} steps), after "
-        f"{args.steps} env steps. Command: `python benchmarks/compare.py {' '.join(argv if argv is not None else sys.argv[1:])}`."
+        f"{args.steps} env steps. Command: `python benchmarks/compare.py {command}`."
     )
     table = markdown(summary, args.envs, labels, header)
     (out / "compare.md").write_text(table)
