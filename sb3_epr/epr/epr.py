@@ -37,6 +37,7 @@ from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_epr.common.bonus import OptimismBonusCallback, check_bonus_arguments, find_bonus_callback
 from sb3_epr.common.buffers import DictHistoryReplayBuffer, HistoryReplayBuffer
 from sb3_epr.common.history import HistoryState, HistoryWindow
 from sb3_epr.epr.policies import (
@@ -146,6 +147,17 @@ class EPR(OffPolicyAlgorithm):
         the probability that an env takes a uniformly random action
     :param critic_trains_encoder: whether the critic's TD loss also trains f (the default, chosen by the learning
         benchmark; CTRL-SAC and SPEDE stop that gradient and read phi from the target f)
+    :param bonus_coef: beta >= 0 of the elliptical bonus b = sqrt(phi^T Sigma^-1 phi) (eq. 19): learn() adds
+        beta * b to the reward (UCB), learn_offline() subtracts it (LCB); 0 (default): no bonus, no Sigma. When
+        non-zero, an :class:`~sb3_epr.common.bonus.OptimismBonusCallback` is attached automatically
+    :param bonus_ridge: lambda_b > 0 of Sigma = lambda_b I + sum_i phi_i phi_i^T
+    :param bonus_refresh_interval: K, gradient updates between two refreshes of Sigma and its Cholesky factor
+    :param bonus_sigma_mode: how Sigma follows the drifting phi: ``"rebuild"`` (default: from scratch every K updates
+        with the current target f over the buffer, eq. 19 as written and count-based) or ``"decay"`` (decayed
+        accumulation of the replayed batches); see :class:`~sb3_epr.common.bonus.OptimismBonusCallback`
+    :param bonus_decay: the decay of Sigma per update in ``"decay"`` mode
+    :param bonus_rebuild_samples: M, the most buffer transitions a rebuild reads (weighted N / M when N > M)
+    :param bonus_schedule: beta's schedule: ``"constant"`` or ``"linear"`` (down to 0 at the end of the run)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -199,7 +211,18 @@ class EPR(OffPolicyAlgorithm):
         representation_updates: int = 1,
         random_action_prob: float = 0.0,
         critic_trains_encoder: bool = True,
+        bonus_coef: float = 0.0,
+        bonus_ridge: float = 1.0,
+        bonus_refresh_interval: int = 1000,
+        bonus_sigma_mode: str = "rebuild",
+        bonus_decay: float = 0.999,
+        bonus_rebuild_samples: int = 10_000,
+        bonus_schedule: str = "constant",
     ):
+        check_bonus_arguments(
+            bonus_ridge, bonus_coef, bonus_refresh_interval, bonus_sigma_mode, bonus_decay, bonus_rebuild_samples,
+            bonus_schedule,
+        )
         self._check_arguments(
             history_length=history_length,
             embedding_dim=embedding_dim,
@@ -263,6 +286,14 @@ class EPR(OffPolicyAlgorithm):
         # Reward bonus b(x, a) and its coefficient beta, set by OptimismBonusCallback (None: no bonus)
         self.reward_bonus: Callable[[th.Tensor], th.Tensor] | None = None
         self.bonus_coef_value = 0.0
+        self.bonus_coef = float(bonus_coef)
+        self.bonus_ridge = float(bonus_ridge)
+        self.bonus_refresh_interval = int(bonus_refresh_interval)
+        self.bonus_sigma_mode = bonus_sigma_mode
+        self.bonus_decay = float(bonus_decay)
+        self.bonus_rebuild_samples = int(bonus_rebuild_samples)
+        self.bonus_schedule = bonus_schedule
+        self._offline = False  # True while learn_offline() runs: the bonus is subtracted
 
         if _init_setup_model:
             self._setup_model()
@@ -549,6 +580,51 @@ class EPR(OffPolicyAlgorithm):
             bonuses = th.cat([b.reshape(-1) for b in bonus_logs])
             self.logger.record("train/bonus_mean", bonuses.mean().item())
             self.logger.record("train/bonus_max", bonuses.max().item())
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        """SB3's, plus an OptimismBonusCallback when ``bonus_coef != 0`` and the user passed none."""
+        if getattr(self, "bonus_coef", 0.0) != 0.0 and find_bonus_callback(callback) is None:
+            bonus_callback = OptimismBonusCallback()
+            if callback is None:
+                callback = bonus_callback
+            else:
+                callback = [*callback, bonus_callback] if isinstance(callback, list) else [callback, bonus_callback]
+        return super()._init_callback(callback, progress_bar)
+
+    def learn_offline(
+        self: SelfEPR,
+        dataset: Any,
+        gradient_steps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1000,
+        tb_log_name: str = "EPR_offline",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+        ood_penalty: bool = True,
+    ) -> SelfEPR:
+        """
+        Train on a fixed dataset with the bonus subtracted (LCB, paper §3.1); the env is never stepped (only an
+        EvalCallback you pass steps its own eval env). The replay buffer is replaced by the dataset.
+
+        :param dataset: a Minari dataset (object or local id), the path of a buffer saved with
+            ``save_replay_buffer``, or a dict / .npz path of observations, actions, rewards, terminations,
+            truncations (see :mod:`sb3_epr.epr.offline`); it is checked before any training
+        :param gradient_steps: number of gradient updates (``num_timesteps`` counts them; callbacks run after each)
+        :param callback: callback(s) called after every update (e.g. EvalCallback; an OptimismBonusCallback of
+            yours replaces the automatic one)
+        :param log_interval: dump the logs every this many updates
+        :param tb_log_name: the name of the run for TensorBoard logging
+        :param reset_num_timesteps: whether or not to reset the current timestep number (used in logging)
+        :param progress_bar: Display a progress bar using tqdm and rich.
+        :param ood_penalty: with ``bonus_coef > 0``, also regress Q on the policy's and uniform actions toward
+            ``Q' - beta * b`` (the LCB off the data); without it only the dataset actions' rewards are penalised
+        :return: the trained model
+        """
+        from sb3_epr.epr.offline import learn_offline
+
+        return learn_offline(
+            self, dataset, gradient_steps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar, ood_penalty
+        )  # type: ignore[return-value]
 
     def learn(
         self: SelfEPR,

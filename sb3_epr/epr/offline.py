@@ -1,0 +1,399 @@
+"""
+Offline EPR with a lower confidence bound (LCB, paper §3.1): datasets into a HistoryReplayBuffer, and the loop.
+
+Accepted datasets (:func:`load_offline_buffer`):
+
+* a Minari dataset, as a ``minari.MinariDataset`` or as the id of a dataset stored locally (never downloaded);
+* a replay buffer saved with ``model.save_replay_buffer(path)`` (SB3's ``ReplayBuffer`` or a
+  ``HistoryReplayBuffer``), as the path of its pickle;
+* a dict, or the path of an ``.npz``, of arrays ``observations``, ``actions``, ``rewards``, ``terminations``,
+  ``truncations`` (actions in the env's units). ``next_observations`` is optional: without it, ``observations``
+  must follow Minari's layout, each episode's T steps being followed by its final observation (N + number of
+  episodes rows in all).
+
+Every transition goes through ``HistoryReplayBuffer.add`` in time order, with the episode boundaries of the data,
+so the history windows (and their masks) are built exactly as online.
+"""
+
+import pathlib
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.save_util import load_from_pkl
+from stable_baselines3.common.type_aliases import MaybeCallback
+from torch.nn import functional as F
+
+from sb3_epr.common.bonus import find_bonus_callback
+from sb3_epr.common.buffers import HistoryReplayBuffer
+
+if TYPE_CHECKING:  # pragma: no cover
+    from sb3_epr.epr.epr import EPR
+
+REQUIRED_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
+Obs = np.ndarray | dict[str, np.ndarray]
+
+
+def _take(obs: Obs, index: Any) -> Obs:
+    return {key: value[index] for key, value in obs.items()} if isinstance(obs, dict) else obs[index]
+
+
+def _n_rows(obs: Obs) -> int:
+    if isinstance(obs, dict):
+        lengths = {len(value) for value in obs.values()}
+        if len(lengths) != 1:
+            raise ValueError(f"The observation keys of the dataset have different lengths: {sorted(lengths)}")
+        return lengths.pop()
+    return len(obs)
+
+
+def _check_finite(name: str, value: Obs) -> None:
+    items = value.items() if isinstance(value, dict) else [("", value)]
+    for key, array in items:
+        array = np.asarray(array)
+        if np.issubdtype(array.dtype, np.floating) and not np.all(np.isfinite(array)):
+            first = int(np.argwhere(~np.isfinite(array.reshape(len(array), -1)))[0, 0])
+            label = f"{name}['{key}']" if key else name
+            raise ValueError(f"The dataset's {label} contains NaN or inf (first at transition {first}); clean it first")
+
+
+def _check_obs_space(obs: Obs, space: spaces.Space, what: str) -> None:
+    if isinstance(space, spaces.Dict):
+        if not isinstance(obs, dict) or set(obs) != set(space.spaces):
+            keys = sorted(obs) if isinstance(obs, dict) else "an array"
+            raise ValueError(f"{what}: the observations have keys {keys}, the model's Dict space {sorted(space.spaces)}")
+        for key, sub_space in space.spaces.items():
+            _check_obs_space(obs[key], sub_space, f"{what} (key '{key}')")
+        return
+    if isinstance(obs, dict):
+        raise ValueError(f"{what}: the observations are a dict {sorted(obs)}, the model's observation space is {space}")
+    if tuple(obs.shape[1:]) != tuple(space.shape or ()):
+        raise ValueError(
+            f"{what}: observations of shape {tuple(obs.shape[1:])} do not match the model's observation space {space}"
+        )
+
+
+def _check_space_match(dataset_space: spaces.Space | None, model_space: spaces.Space, name: str) -> None:
+    """A dataset that declares its spaces (Minari, SB3 buffer) must declare the model's."""
+    if dataset_space is None:
+        return
+    same = type(dataset_space) is type(model_space) and getattr(dataset_space, "shape", None) == model_space.shape
+    if same and isinstance(model_space, spaces.Box):
+        assert isinstance(dataset_space, spaces.Box)
+        same = bool(np.allclose(dataset_space.low, model_space.low) and np.allclose(dataset_space.high, model_space.high))
+    if not same:
+        raise ValueError(f"The dataset's {name} space {dataset_space} does not match the model's {model_space}")
+
+
+# ---------------------------------------------------------------------- readers: everything to one layout
+def _from_arrays(data: dict[str, Any]) -> dict[str, Any]:
+    """Check a dict of arrays; return obs, next_obs, actions (env units), rewards, terminations, truncations."""
+    missing = [key for key in REQUIRED_KEYS if key not in data]
+    if missing:
+        raise ValueError(f"The offline dataset is missing the key(s) {missing}; it needs {list(REQUIRED_KEYS)}")
+    actions = np.asarray(data["actions"], dtype=np.float32)
+    n_steps = len(actions)
+    if n_steps == 0:
+        raise ValueError("The offline dataset is empty (0 transitions)")
+    rewards = np.asarray(data["rewards"], dtype=np.float64).reshape(-1)
+    terminations = np.asarray(data["terminations"]).astype(bool).reshape(-1)
+    truncations = np.asarray(data["truncations"]).astype(bool).reshape(-1)
+    for name, value in (("rewards", rewards), ("terminations", terminations), ("truncations", truncations)):
+        if len(value) != n_steps:
+            raise ValueError(f"The dataset has {n_steps} actions but {len(value)} {name}")
+    observations = data["observations"]
+    if isinstance(observations, dict):
+        observations = {key: np.asarray(value) for key, value in observations.items()}
+    else:
+        observations = np.asarray(observations)
+    ends = terminations | truncations
+    if "next_observations" in data and data["next_observations"] is not None:
+        next_observations = data["next_observations"]
+        next_observations = (
+            {key: np.asarray(value) for key, value in next_observations.items()}
+            if isinstance(next_observations, dict)
+            else np.asarray(next_observations)
+        )
+        if _n_rows(observations) != n_steps or _n_rows(next_observations) != n_steps:
+            raise ValueError(
+                f"observations ({_n_rows(observations)}) and next_observations ({_n_rows(next_observations)}) must "
+                f"have one row per transition ({n_steps})"
+            )
+    else:
+        # Minari's layout: each episode's observations o_0..o_T, its T actions
+        n_episodes = int(ends.sum()) + (0 if ends[-1] else 1)
+        if _n_rows(observations) != n_steps + n_episodes:
+            raise ValueError(
+                f"Without next_observations, observations must hold N + number of episodes = {n_steps + n_episodes} "
+                f"rows (each episode followed by its final observation, as Minari stores them), got "
+                f"{_n_rows(observations)}. Pass next_observations explicitly otherwise."
+            )
+        episode_index = np.concatenate([[0], np.cumsum(ends)[:-1]])
+        obs_index = np.arange(n_steps) + episode_index
+        next_observations = _take(observations, obs_index + 1)
+        observations = _take(observations, obs_index)
+    if not ends[-1]:
+        truncations = truncations.copy()
+        truncations[-1] = True  # the data stops mid-episode: a time-limit end
+    return dict(
+        observations=observations,
+        next_observations=next_observations,
+        actions=actions,
+        rewards=rewards,
+        terminations=terminations,
+        truncations=truncations,
+        scaled=False,
+        spaces=(None, None),
+    )
+
+
+def _from_minari(dataset: Any) -> dict[str, Any]:
+    episodes = list(dataset.iterate_episodes())
+    if not episodes or sum(len(episode.actions) for episode in episodes) == 0:
+        raise ValueError(f"The Minari dataset {getattr(dataset, 'spec', dataset)} is empty (0 transitions)")
+
+    def cat(values: list[Any]) -> Obs:
+        if isinstance(values[0], dict):
+            return {key: np.concatenate([value[key] for value in values]) for key in values[0]}
+        return np.concatenate(values)
+
+    arrays = _from_arrays(
+        dict(
+            observations=cat([episode.observations for episode in episodes]),
+            actions=np.concatenate([episode.actions for episode in episodes]),
+            rewards=np.concatenate([episode.rewards for episode in episodes]),
+            terminations=np.concatenate([episode.terminations for episode in episodes]),
+            truncations=np.concatenate(
+                [np.asarray(episode.truncations) | _episode_end(episode) for episode in episodes]
+            ),
+        )
+    )
+    arrays["spaces"] = (dataset.observation_space, dataset.action_space)
+    return arrays
+
+
+def _episode_end(episode: Any) -> np.ndarray:
+    """Close every Minari episode at its last step (an episode cut without a flag ends there anyway)."""
+    end = np.zeros(len(episode.actions), dtype=bool)
+    if not (episode.terminations[-1] or episode.truncations[-1]):
+        end[-1] = True
+    return end
+
+
+def _from_sb3_buffer(buffer: ReplayBuffer) -> dict[str, Any]:
+    """Transitions of a saved SB3 replay buffer in time order per env (actions are already scaled)."""
+    size = buffer.buffer_size if buffer.full else buffer.pos
+    if size == 0:
+        raise ValueError("The saved replay buffer is empty (0 transitions)")
+    order = (np.arange(size) + buffer.pos) % buffer.buffer_size if buffer.full else np.arange(size)
+    obs_store, next_store = buffer.observations, buffer.next_observations
+    unwrap = isinstance(buffer, HistoryReplayBuffer) and not buffer.is_dict
+    if unwrap:
+        obs_store = obs_store["obs"]  # type: ignore[index]
+        next_store = next_store.get("obs") if isinstance(next_store, dict) else next_store  # type: ignore[union-attr]
+    optimize = bool(getattr(buffer, "optimize_memory_usage", False))
+    if optimize:
+        raise ValueError(
+            "Replay buffers saved with optimize_memory_usage=True are not supported offline (their final "
+            "observations are not all stored); save one with optimize_memory_usage=False"
+        )
+    parts: dict[str, list[Any]] = {k: [] for k in ("observations", "next_observations", "actions", "rewards", "term", "trunc")}
+    for env_idx in range(buffer.n_envs):
+        parts["observations"].append(_take(obs_store, (order, env_idx)))
+        parts["next_observations"].append(_take(next_store, (order, env_idx)))
+        parts["actions"].append(buffer.actions[order, env_idx].reshape(size, -1))
+        parts["rewards"].append(buffer.rewards[order, env_idx])
+        dones = buffer.dones[order, env_idx].astype(bool)
+        timeouts = buffer.timeouts[order, env_idx].astype(bool)
+        trunc = dones & timeouts
+        trunc[-1] = trunc[-1] or not dones[-1]  # an env's stream is cut here
+        parts["term"].append(dones & ~timeouts)
+        parts["trunc"].append(trunc)
+
+    def cat(values: list[Any]) -> Obs:
+        if isinstance(values[0], dict):
+            return {key: np.concatenate([value[key] for value in values]) for key in values[0]}
+        return np.concatenate(values)
+
+    arrays = _from_arrays(
+        dict(
+            observations=cat(parts["observations"]),
+            next_observations=cat(parts["next_observations"]),
+            actions=np.concatenate(parts["actions"]),
+            rewards=np.concatenate(parts["rewards"]),
+            terminations=np.concatenate(parts["term"]),
+            truncations=np.concatenate(parts["trunc"]),
+        )
+    )
+    arrays["scaled"] = True
+    arrays["spaces"] = (buffer.observation_space, buffer.action_space)
+    return arrays
+
+
+def read_dataset(dataset: Any) -> dict[str, Any]:
+    """Any accepted dataset (see the module docstring) as checked arrays, one row per transition."""
+    if isinstance(dataset, ReplayBuffer):
+        return _from_sb3_buffer(dataset)
+    if isinstance(dataset, dict):
+        return _from_arrays(dataset)
+    if hasattr(dataset, "iterate_episodes") and hasattr(dataset, "observation_space"):
+        return _from_minari(dataset)
+    if isinstance(dataset, str | pathlib.Path):
+        path = pathlib.Path(dataset)
+        if path.suffix == ".npz" and path.exists():
+            with np.load(path, allow_pickle=False) as npz:
+                return _from_arrays({key: npz[key] for key in npz.files})
+        if path.suffix in (".pkl", ".pickle") or path.exists() or path.with_suffix(".pkl").exists():
+            loaded = load_from_pkl(path)
+            if not isinstance(loaded, ReplayBuffer):
+                raise ValueError(f"{path} holds a {type(loaded).__name__}, not a replay buffer saved by save_replay_buffer")
+            return _from_sb3_buffer(loaded)
+        try:
+            import minari
+        except ImportError as error:  # pragma: no cover
+            raise ImportError(f"{dataset!r} is no file; to load it as a Minari id: pip install 'sb3_epr[offline]'") from error
+        local = minari.list_local_datasets()
+        if str(dataset) not in local:
+            raise ValueError(
+                f"{dataset!r} is neither a file nor a local Minari dataset (local ones: {sorted(local)}); "
+                "EPR never downloads datasets: use minari.download_dataset first"
+            )
+        return _from_minari(minari.load_dataset(str(dataset)))
+    raise TypeError(
+        f"Unsupported offline dataset {type(dataset).__name__}: pass a Minari dataset or local id, the path of a "
+        f"saved replay buffer, or a dict / .npz path of {list(REQUIRED_KEYS)}"
+    )
+
+
+def load_offline_buffer(dataset: Any, model: "EPR") -> HistoryReplayBuffer:
+    """
+    Read, check and store a dataset in a fresh history buffer of the model's kind (nothing is trained here).
+
+    :param dataset: see the module docstring
+    :param model: the EPR model (its spaces, history length, device and buffer class)
+    :return: the filled buffer
+    """
+    arrays = read_dataset(dataset)
+    dataset_obs_space, dataset_action_space = arrays["spaces"]
+    _check_space_match(dataset_obs_space, model.observation_space, "observation")
+    _check_space_match(dataset_action_space, model.action_space, "action")
+    _check_obs_space(arrays["observations"], model.observation_space, "The dataset does not fit the model")
+    _check_obs_space(arrays["next_observations"], model.observation_space, "The dataset does not fit the model")
+    action_space = model.action_space
+    assert isinstance(action_space, spaces.Box)
+    actions = arrays["actions"]
+    if actions.reshape(len(actions), -1).shape[1] != int(np.prod(action_space.shape)):
+        raise ValueError(f"The dataset's actions have shape {actions.shape[1:]}, the model's action space is {action_space}")
+    _check_finite("observations", arrays["observations"])
+    _check_finite("next_observations", arrays["next_observations"])
+    _check_finite("rewards", arrays["rewards"])
+    _check_finite("actions", actions)
+    if arrays["scaled"]:
+        scaled = actions.reshape(len(actions), *action_space.shape)
+    else:
+        low, high = action_space.low, action_space.high
+        shaped = actions.reshape(len(actions), *action_space.shape)
+        outside = (shaped < low - 1e-6) | (shaped > high + 1e-6)
+        if np.any(outside):
+            first = int(np.argwhere(outside.reshape(len(actions), -1))[0, 0])
+            raise ValueError(
+                f"The dataset's actions leave the model's action space {action_space} (first at transition {first})"
+            )
+        scaled = model.policy.scale_action(actions.reshape(len(actions), *action_space.shape))
+
+    n_steps = len(actions)
+    buffer_class = model.replay_buffer_class if isinstance(model.replay_buffer_class, type) else HistoryReplayBuffer
+    kwargs = {k: v for k, v in (model.replay_buffer_kwargs or {}).items() if k not in ("history_length",)}
+    kwargs.pop("optimize_memory_usage", None)
+    buffer: HistoryReplayBuffer = buffer_class(  # type: ignore[call-arg]
+        max(n_steps, 2),
+        model.observation_space,
+        action_space,
+        device=model.device,
+        n_envs=1,
+        optimize_memory_usage=False,
+        history_length=model.history_length,
+        **kwargs,
+    )
+    obs, next_obs = arrays["observations"], arrays["next_observations"]
+    terminations, truncations = arrays["terminations"], arrays["truncations"]
+    rewards = arrays["rewards"].astype(np.float32)
+    buffer.start_new_episodes()
+    for t in range(n_steps):
+        done = bool(terminations[t] or truncations[t])
+        infos = [{"TimeLimit.truncated": bool(truncations[t] and not terminations[t])}]
+        step = slice(t, t + 1)
+        buffer.add(_take(obs, step), _take(next_obs, step), scaled[step], rewards[step], np.array([done]), infos)
+    return buffer
+
+
+def ood_penalty_step(model: "EPR", bonus: Any, beta: float) -> th.Tensor:
+    """
+    The LCB where the critic is queried off the data: Q(x_t, a) -> min_j Q'_j(x_t, a) - beta b(x_t, a) for a ~ pi(x_t)
+    and a ~ U(-1, 1) (as PBRL's out-of-distribution target), updating the critic heads only.
+
+    The reward-level LCB ``r - beta b(x_t, a_t)`` of train() only touches the dataset's own actions; this term
+    carries the same bonus to the actions the actor would pick, so that Q falls where the data say nothing.
+    """
+    policy = model.policy
+    data = model.replay_buffer.sample(model.batch_size, env=model._vec_normalize_env)
+    with th.no_grad():
+        history = policy.history_features(data.observations, data.history_actions, data.history_mask)
+        actions_pi, _ = model.actor.action_log_prob(policy.actor_input(history))
+        uniform = th.rand_like(actions_pi) * 2 - 1
+        histories, actions = th.cat([history, history]), th.cat([actions_pi, uniform])
+        phi_target = policy.phi(policy.embed_history(histories, actions, target=True))
+        penalty = bonus(phi_target).reshape(-1, 1)
+        target_q = policy.critic_target(phi_target).min(dim=1, keepdim=True).values - beta * penalty
+        phi = policy.phi(policy.embed_history(histories, actions)) if model.critic_trains_encoder else phi_target
+    current_q = model.critic(phi)
+    loss = 0.5 * F.mse_loss(current_q, target_q.expand_as(current_q), reduction="none").mean(0).sum()
+    policy.critic_optimizer.zero_grad()
+    loss.backward()
+    policy.critic_optimizer.step()
+    return loss.detach()
+
+
+def learn_offline(
+    model: "EPR",
+    dataset: Any,
+    gradient_steps: int,
+    callback: MaybeCallback = None,
+    log_interval: int = 1000,
+    tb_log_name: str = "EPR_offline",
+    reset_num_timesteps: bool = True,
+    progress_bar: bool = False,
+    ood_penalty: bool = True,
+) -> "EPR":
+    """See :meth:`sb3_epr.EPR.learn_offline`."""
+    if isinstance(gradient_steps, bool) or int(gradient_steps) < 1:
+        raise ValueError(f"gradient_steps must be a positive integer, got {gradient_steps!r}")
+    buffer = load_offline_buffer(dataset, model)  # every check happens here, before any training
+    model.replay_buffer = buffer
+    model._offline = True
+    try:
+        total, callback = model._setup_learn(int(gradient_steps), callback, reset_num_timesteps, tb_log_name, progress_bar)
+        bonus_callback = find_bonus_callback(callback)
+        callback.on_training_start(locals(), globals())
+        ood_losses: list[th.Tensor] = []
+        while model.num_timesteps < total:
+            model.train(gradient_steps=1, batch_size=model.batch_size)
+            if ood_penalty and bonus_callback is not None and bonus_callback.bonus is not None and bonus_callback.beta > 0:
+                ood_losses.append(ood_penalty_step(model, bonus_callback.bonus_of, bonus_callback.beta))
+            model.num_timesteps += 1
+            model._update_current_progress_remaining(model.num_timesteps, total)
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            if log_interval > 0 and model.num_timesteps % log_interval == 0:
+                if ood_losses:
+                    model.logger.record("train/ood_penalty_loss", th.stack(ood_losses).mean().item())
+                    ood_losses = []
+                model.logger.record("time/gradient_steps", model.num_timesteps)
+                model.logger.dump(step=model.num_timesteps)
+        callback.on_training_end()
+    finally:
+        model._offline = False
+    return model
