@@ -34,6 +34,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_epr.common.history import HistoryState, HistoryWindow
+from sb3_epr.common.torch_layers import check_image_size
 
 DEFAULT_NET_ARCH: dict[str, list[int]] = {"pi": [256, 256], "f": [256, 256], "g": [256, 256], "qf": [128]}
 
@@ -250,6 +251,7 @@ class EPRPolicy(BasePolicy):
     def _build(self, lr_schedule: Schedule) -> None:
         action_dim = get_action_dim(self.action_space)
         # One per-step encoder, shared by f, g and the actor
+        check_image_size(self.observation_space, self.features_extractor_class)
         self.features_extractor = self.make_features_extractor()
         step_dim = self.features_extractor.features_dim
         length = self.history_length

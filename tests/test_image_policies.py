@@ -1,0 +1,203 @@
+"""EPR on pixels: CnnPolicy and MultiInputPolicy end to end on the FetchReach pixel envs (small images)."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.torch_layers import CombinedExtractor, NatureCNN
+from torch import nn
+
+import sb3_epr  # noqa: F401  (registers the pixel envs)
+from sb3_epr import EPR
+from sb3_epr.common.buffers import DictHistoryReplayBuffer, HistoryReplayBuffer
+from sb3_epr.common.torch_layers import SmallCNN, SmallCombinedExtractor
+
+SIZE = 16
+# env id, policy, per-step extractor and its kwargs
+SETUPS: dict[str, tuple[str, str, type[nn.Module], dict[str, Any]]] = {
+    "cnn": ("FetchReachPixelsImage-v4", "CnnPolicy", SmallCNN, dict(features_dim=16, n_channels=8)),
+    "multi_input": ("FetchReachPixels-v4", "MultiInputPolicy", SmallCombinedExtractor, dict(cnn_output_dim=16, n_channels=8)),
+}
+
+
+def make_model(
+    setup: str, small_kwargs: dict[str, Any], history_length: int, env: gym.Env | None = None, **kwargs: Any
+) -> EPR:
+    """An EPR with the small sizes of the tests and the setup's policy and small per-step encoder."""
+    env_id, policy, extractor, extractor_kwargs = SETUPS[setup]
+    policy_kwargs = {
+        **small_kwargs["policy_kwargs"],
+        "features_extractor_class": extractor,
+        "features_extractor_kwargs": extractor_kwargs,
+    }
+    env = gym.make(env_id, width=SIZE, height=SIZE) if env is None else env
+    options = {**small_kwargs, "buffer_size": 2_000, "seed": 0, **kwargs, "policy_kwargs": policy_kwargs}
+    return EPR(policy, env, history_length=history_length, **options)
+
+
+def conv_weights(module: nn.Module) -> list[th.Tensor]:
+    return [param for sub in module.modules() if isinstance(sub, nn.Conv2d) for param in sub.parameters()]
+
+
+@pytest.mark.parametrize("setup", list(SETUPS))
+def test_learn_on_pixels_trains_the_encoder(setup, small_kwargs):
+    model = make_model(setup, small_kwargs, history_length=3)
+    assert isinstance(model.replay_buffer, DictHistoryReplayBuffer if setup == "multi_input" else HistoryReplayBuffer)
+    before = [w.detach().clone() for w in conv_weights(model.policy)]
+    assert len(before) == 6  # the three convolutions (weight and bias) of one SmallCNN
+    model.learn(250)
+    assert model.num_timesteps == 250
+    assert model._n_updates == 250 - small_kwargs["learning_starts"]
+    # the per-step encoder is trained (by f, g and the critic)
+    assert all(not th.equal(b, a) for b, a in zip(before, conv_weights(model.policy), strict=True))
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())
+    # the env's own episodes (50 steps) run through predict with the window as state
+    eval_env = gym.make(SETUPS[setup][0], width=SIZE, height=SIZE)
+    mean_return, _ = evaluate_policy(model, eval_env, n_eval_episodes=1)
+    assert -50.0 <= mean_return <= 0.0  # FetchReach's sparse reward: -1 per step away from the goal
+
+
+@pytest.mark.parametrize(
+    "env_id, policy, extractor",
+    [("FetchReachPixelsImage-v4", "CnnPolicy", NatureCNN), ("FetchReachPixels-v4", "MultiInputPolicy", CombinedExtractor)],
+)
+def test_default_extractors_at_36x36(env_id, policy, extractor, small_kwargs):
+    """The aliases' defaults (NatureCNN, CombinedExtractor) work at NatureCNN's smallest size."""
+    model = EPR(policy, gym.make(env_id, width=36, height=36), history_length=2, buffer_size=500, seed=0, **small_kwargs)
+    assert type(model.policy.features_extractor) is extractor
+    model.learn(small_kwargs["learning_starts"] + 10)
+    assert model._n_updates == 10
+
+
+@pytest.mark.parametrize("setup", list(SETUPS))
+def test_clear_error_for_images_too_small_for_nature_cnn(setup, small_kwargs):
+    env_id, policy, extractor, _ = SETUPS[setup]
+    with pytest.raises(ValueError, match=rf"at least 36x36.*features_extractor_class={extractor.__name__}"):
+        EPR(policy, gym.make(env_id, width=SIZE, height=SIZE), **small_kwargs)
+
+
+@pytest.mark.parametrize("setup", list(SETUPS))
+def test_conv_encoder_is_shared_across_window_steps(setup, small_kwargs):
+    length = 4
+    model = make_model(setup, small_kwargs, history_length=length)
+    policy = model.policy
+    # one encoder: the same conv weights as a model with L = 1, all of them in the per-step extractor
+    single = make_model(setup, small_kwargs, history_length=1)
+    assert [w.shape for w in conv_weights(policy)] == [w.shape for w in conv_weights(single.policy)]
+    assert len(conv_weights(policy)) == len(conv_weights(policy.features_extractor)) == 6
+
+    # a window whose first and last frames are the same image, with distinct frames in between
+    env = gym.make(SETUPS[setup][0], width=SIZE, height=SIZE)
+    frames = [env.reset(seed=0)[0]]
+    for _ in range(length - 2):
+        frames.append(env.step(env.action_space.sample())[0])
+    frames.append(frames[0])
+
+    def stack(items: list[Any]) -> Any:
+        if isinstance(items[0], dict):
+            return {key: th.as_tensor(np.stack([item[key] for item in items]))[None] for key in items[0]}
+        return th.as_tensor(np.stack(items))[None]
+
+    window = stack(frames)  # (1, L, ...)
+    actions = th.zeros(1, length - 1, model.action_space.shape[0])
+    mask = th.ones(1, length)
+    with th.no_grad():
+        history = policy.history_features(window, actions, mask)
+        step_dim = policy.features_extractor.features_dim
+        per_step = history[0, : length * step_dim].view(length, step_dim)
+        one = stack([frames[0]])  # (1, 1, ...) -> a batch of one single observation
+        alone = policy.step_features({k: v[:, 0] for k, v in one.items()} if isinstance(one, dict) else one[:, 0])[0]
+    assert th.equal(per_step[0], per_step[-1])
+    assert not th.equal(per_step[0], per_step[1])  # a different frame gives different features
+    th.testing.assert_close(per_step[0], alone)
+    # a padded (masked) step contributes zeros
+    with th.no_grad():
+        padded = policy.history_features(window, actions, th.tensor([[0.0, 1.0, 1.0, 1.0]]))
+    assert th.count_nonzero(padded[0, :step_dim]) == 0
+    th.testing.assert_close(padded[0, step_dim : length * step_dim], history[0, step_dim : length * step_dim])
+
+
+@pytest.mark.parametrize("setup", list(SETUPS))
+def test_save_load_same_deterministic_actions(setup, small_kwargs, tmp_path):
+    model = make_model(setup, small_kwargs, history_length=3)
+    model.learn(small_kwargs["learning_starts"] + 30)
+    model.save(tmp_path / "epr_pixels")
+    env_id = SETUPS[setup][0]
+    loaded = EPR.load(tmp_path / "epr_pixels", env=gym.make(env_id, width=SIZE, height=SIZE), device="cpu")
+    assert type(loaded.policy.features_extractor) is SETUPS[setup][2]
+    saved = model.policy.state_dict()
+    for name, value in loaded.policy.state_dict().items():
+        assert th.equal(value, saved[name]), name
+
+    env = gym.make(env_id, width=SIZE, height=SIZE)
+    obs, _ = env.reset(seed=3)
+    state_a = state_b = None
+    start = np.array([True])
+    actions = []
+    for _ in range(12):
+        action_a, state_a = model.predict(obs, state=state_a, episode_start=start, deterministic=True)
+        action_b, state_b = loaded.predict(obs, state=state_b, episode_start=start, deterministic=True)
+        np.testing.assert_array_equal(action_a, action_b)
+        actions.append(action_a)
+        obs, *_ = env.step(action_a)
+        start = np.array([False])
+    assert np.ptp(np.array(actions), axis=0).max() > 0  # the actions follow the frames (not a constant)
+
+
+class RecordObservations(gym.Wrapper):
+    """Keep every observation the env returns, flagged True when it is the last one of an episode."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.record: list[tuple[Any, bool]] = []
+
+    def reset(self, **kwargs: Any) -> Any:
+        obs, info = self.env.reset(**kwargs)
+        self.record.append((obs, False))
+        return obs, info
+
+    def step(self, action: Any) -> Any:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.record.append((obs, terminated or truncated))
+        return obs, reward, terminated, truncated, info
+
+
+@pytest.mark.parametrize("setup", list(SETUPS))
+def test_buffer_stores_each_frame_once_as_uint8(setup, small_kwargs):
+    env_id = SETUPS[setup][0]
+    n_steps, capacity = 110, 500  # two 50-step episodes and a part of the third; storage only, no updates
+
+    def build(history_length: int) -> EPR:
+        env = RecordObservations(gym.make(env_id, width=SIZE, height=SIZE))
+        options = dict(buffer_size=capacity, optimize_memory_usage=True, learning_starts=n_steps)
+        return make_model(setup, small_kwargs, history_length, env=env, **options)
+
+    model = build(history_length=4)
+    buffer = model.replay_buffer
+    frames = buffer.observations["image" if setup == "multi_input" else "obs"]
+    assert frames.dtype == np.uint8
+    assert frames.shape == (capacity, 1, 3, SIZE, SIZE)
+    assert buffer.next_observations == {}  # o_{t+1} is read from the next slot, not stored twice
+    assert frames.nbytes == capacity * 3 * SIZE * SIZE
+    assert sum(a.nbytes for a in buffer.observations.values()) == sum(
+        a.nbytes for a in build(history_length=1).replay_buffer.observations.values()
+    )
+
+    model.learn(n_steps)
+    record = model.env.envs[0].env.record  # type: ignore[union-attr]
+    seen = [obs for obs, last in record if not last]  # what the agent saw, in order (final frames are kept aside)
+    expected = np.stack([obs["image"] if isinstance(obs, dict) else obs for obs in seen[:n_steps]])
+    np.testing.assert_array_equal(frames[:n_steps, 0], expected)
+    assert len(buffer._final_observations) == 2  # the two finished episodes
+
+    samples = buffer.sample(8)
+    images = samples.observations["image"] if isinstance(samples.observations, dict) else samples.observations
+    assert images.dtype == th.uint8
+    assert images.shape == (8, 4, 3, SIZE, SIZE)
