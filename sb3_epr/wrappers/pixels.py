@@ -54,7 +54,8 @@ def fetch_goal(env: gym.Env) -> np.ndarray:
     :param env: (wrapped) Gymnasium-Robotics Fetch env
     :return: The goal position (3,)
     """
-    return np.asarray(env.unwrapped.goal, dtype=np.float64).copy()
+    base: Any = env.unwrapped
+    return np.asarray(base.goal, dtype=np.float64).copy()
 
 
 def fetch_gripper_position(env: gym.Env) -> np.ndarray:
@@ -62,7 +63,7 @@ def fetch_gripper_position(env: gym.Env) -> np.ndarray:
     :param env: (wrapped) Gymnasium-Robotics Fetch env
     :return: The gripper (``robot0:grip`` site) position (3,), i.e. ``achieved_goal`` for FetchReach
     """
-    base = env.unwrapped
+    base: Any = env.unwrapped
     return np.asarray(base._utils.get_site_xpos(base.model, base.data, "robot0:grip"), dtype=np.float64).copy()
 
 
@@ -71,7 +72,8 @@ def metaworld_goal(env: gym.Env) -> np.ndarray:
     :param env: (wrapped) Meta-World env
     :return: The target position (3,)
     """
-    return np.asarray(env.unwrapped._target_pos, dtype=np.float64).copy()
+    base: Any = env.unwrapped
+    return np.asarray(base._target_pos, dtype=np.float64).copy()
 
 
 def metaworld_hand_position(env: gym.Env) -> np.ndarray:
@@ -79,7 +81,8 @@ def metaworld_hand_position(env: gym.Env) -> np.ndarray:
     :param env: (wrapped) Meta-World env
     :return: The tool center point (between the two fingers) position (3,)
     """
-    return np.asarray(env.unwrapped.tcp_center, dtype=np.float64).copy()
+    base: Any = env.unwrapped
+    return np.asarray(base.tcp_center, dtype=np.float64).copy()
 
 
 class GoalDistanceInfo(gym.Wrapper):
@@ -154,7 +157,7 @@ class GoalImageObservation(gym.ObservationWrapper):
         self.flip_vertical = flip_vertical
         self.render_key = render_key
         frame_space = env.observation_space if image_only else env.observation_space[render_key]  # type: ignore[index]
-        height, width, channels = frame_space.shape
+        height, width, channels = frame_space.shape  # type: ignore[misc]
         image_space = spaces.Box(low=0, high=255, shape=(channels, height, width), dtype=np.uint8)
         if image_only:
             self.observation_space = image_space
@@ -236,7 +239,7 @@ def set_fast_rendering(env: gym.Env) -> None:
     """
     import mujoco
 
-    base = env.unwrapped
+    base: Any = env.unwrapped
     base.model.vis.quality.offsamples = 0
     viewer = base.mujoco_renderer._get_viewer("rgb_array")
     viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0

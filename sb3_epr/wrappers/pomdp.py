@@ -147,7 +147,7 @@ def observation_layout(env: gym.Env) -> list[tuple[str, int]]:
         )
 
     layout = [(key, size) for key, size in layout if size > 0]
-    obs_size = int(np.prod(base.observation_space.shape))
+    obs_size = int(np.prod(base.observation_space.shape))  # type: ignore[arg-type]
     if sum(size for _, size in layout) != obs_size:
         raise NotImplementedError(f"Unexpected observation size {obs_size} for {name}, layout {layout}")
     # Cross-check with the env's own description when available
@@ -167,7 +167,7 @@ def segment_indices(env: gym.Env, terms: Sequence[str]) -> np.ndarray:
     :param terms: Names of the segments, e.g. ``("qvel", "cvel")``
     :return: Sorted array of indices
     """
-    indices = []
+    indices: list[int] = []
     offset = 0
     for key, size in observation_layout(env):
         if key in terms:
@@ -187,7 +187,7 @@ def velocity_mask(env: gym.Env, mask_terms: Sequence[str] = DEFAULT_MASKED_TERMS
     unknown = set(mask_terms) - set(ALL_TERMS)
     if unknown:
         raise ValueError(f"Unknown observation terms {sorted(unknown)}, known: {ALL_TERMS}")
-    mask = np.ones(env.observation_space.shape, dtype=env.observation_space.dtype)
+    mask: np.ndarray = np.ones(env.observation_space.shape, dtype=env.observation_space.dtype)  # type: ignore[arg-type,type-var]
     mask[segment_indices(env, mask_terms)] = 0.0
     return mask
 
