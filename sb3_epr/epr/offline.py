@@ -377,20 +377,17 @@ def learn_offline(
         total, callback = model._setup_learn(int(gradient_steps), callback, reset_num_timesteps, tb_log_name, progress_bar)
         bonus_callback = find_bonus_callback(callback)
         callback.on_training_start(locals(), globals())
-        ood_losses: list[th.Tensor] = []
         while model.num_timesteps < total:
             model.train(gradient_steps=1, batch_size=model.batch_size)
             if ood_penalty and bonus_callback is not None and bonus_callback.bonus is not None and bonus_callback.beta > 0:
-                ood_losses.append(ood_penalty_step(model, bonus_callback.bonus_of, bonus_callback.beta))
+                ood_loss = ood_penalty_step(model, bonus_callback.bonus_of, bonus_callback.beta)
+                model.logger.record("train/ood_penalty_loss", ood_loss.item())
             model.num_timesteps += 1
             model._update_current_progress_remaining(model.num_timesteps, total)
             callback.update_locals(locals())
             if not callback.on_step():
                 break
             if log_interval > 0 and model.num_timesteps % log_interval == 0:
-                if ood_losses:
-                    model.logger.record("train/ood_penalty_loss", th.stack(ood_losses).mean().item())
-                    ood_losses = []
                 model.logger.record("time/gradient_steps", model.num_timesteps)
                 model.logger.dump(step=model.num_timesteps)
         callback.on_training_end()

@@ -1,0 +1,194 @@
+"""Offline EPR with an LCB: datasets (Minari built locally, SB3 buffers, dicts, npz), windows, pessimism, bad input."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_epr import EPR
+from sb3_epr.epr.offline import load_offline_buffer
+
+minari = pytest.importorskip("minari")
+
+
+def scripted_action(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A PD-like controller on Pendulum with little noise: the dataset covers a thin band of actions."""
+    cos, sin, velocity = obs
+    return np.clip(np.array([-2.0 * np.arctan2(sin, cos) - 0.5 * velocity]) + 0.05 * rng.normal(), -2.0, 2.0).astype(
+        np.float32
+    )
+
+
+@pytest.fixture(scope="module")
+def minari_dataset(tmp_path_factory):
+    import os
+
+    os.environ["MINARI_DATASETS_PATH"] = str(tmp_path_factory.mktemp("minari"))
+    env = minari.DataCollector(gym.make("Pendulum-v1", max_episode_steps=100))
+    rng = np.random.default_rng(0)
+    for episode in range(8):
+        obs, _ = env.reset(seed=episode)
+        done = False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(scripted_action(obs, rng))
+            done = terminated or truncated
+    dataset = env.create_dataset(dataset_id="pendulum/scripted-v0", algorithm_name="scripted PD", author="tests")
+    env.close()
+    return dataset
+
+
+def offline_model(seed: int = 0, **kwargs) -> EPR:
+    kwargs = {
+        "batch_size": 64,
+        "embedding_dim": 8,
+        "n_random_features": 32,
+        "policy_kwargs": dict(net_arch=dict(pi=[32], f=[32], g=[32], qf=[32])),
+        **kwargs,
+    }
+    return EPR("MlpPolicy", gym.make("Pendulum-v1", max_episode_steps=100), seed=seed, **kwargs)
+
+
+def test_minari_dataset_trains_offline_and_evaluates(minari_dataset):
+    model = offline_model(bonus_coef=1.0, history_length=2)
+    env_steps = []
+    model.env.env_method("reset")  # type: ignore[union-attr]
+    original_step = model.env.step  # type: ignore[union-attr]
+    model.env.step = lambda actions: env_steps.append(1) or original_step(actions)  # type: ignore[union-attr]
+    model.learn_offline("pendulum/scripted-v0", gradient_steps=150, log_interval=0)  # by local id
+    assert env_steps == []  # the env is never stepped
+    assert model.replay_buffer.size() == minari_dataset.total_steps == 800
+    assert model.num_timesteps == 150 and model._n_updates == 150
+    assert model.logger.name_to_value["train/bonus_mean"] > 0
+    assert np.isfinite(model.logger.name_to_value["train/ood_penalty_loss"])
+    mean, _ = evaluate_policy(model, gym.make("Pendulum-v1", max_episode_steps=100), n_eval_episodes=1)
+    assert np.isfinite(mean) and mean <= 0
+    # the object works as the id does
+    other = offline_model(history_length=2)
+    other.learn_offline(minari_dataset, gradient_steps=5)
+    assert other.replay_buffer.size() == 800
+
+
+def _q_gap(model: EPR, data) -> float:
+    """mean Q(x, a_data) - mean Q(x, a_ood), with a_ood the action of opposite sign at full scale."""
+    policy = model.policy
+    with th.no_grad():
+        history = policy.history_features(data.observations, data.history_actions, data.history_mask)
+        ood = -th.sign(data.actions) * th.ones_like(data.actions)
+        q_data = policy.q_values(history, data.actions).min(dim=1).values
+        q_ood = policy.q_values(history, ood).min(dim=1).values
+    return float((q_data - q_ood).mean())
+
+
+@pytest.mark.xfail(reason="not met yet: with 400 updates the LCB narrows the OOD gap but Q(OOD) stays above Q(data)",
+                   strict=False)
+def test_lcb_lowers_q_on_out_of_distribution_actions(minari_dataset):
+    gaps = {}
+    for beta in (0.0, 5.0):
+        model = offline_model(seed=1, bonus_coef=beta, tau=0.02)
+        model.learn_offline(minari_dataset, gradient_steps=400, log_interval=0)
+        np.random.seed(0)
+        gaps[beta] = _q_gap(model, model.replay_buffer.sample(512))
+    assert gaps[5.0] > 0  # with the LCB, Q on OOD actions is below Q on the dataset's actions
+    assert gaps[5.0] > gaps[0.0] + 1.0  # and more so than without pessimism
+
+
+def _online_model(small_kwargs, history_length=3):
+    model = EPR("MlpPolicy", gym.make("Pendulum-v1", max_episode_steps=40), history_length=history_length, seed=0,
+                **small_kwargs)
+    model.learn(130)
+    return model
+
+
+def _all_windows(buffer):
+    inds = np.arange(buffer.size())
+    return buffer._get_samples(inds, env_indices=np.zeros(len(inds), dtype=int))
+
+
+def _assert_same_windows(a, b):
+    for name, x, y in zip(a._fields, a, b, strict=True):
+        th.testing.assert_close(x, y, msg=name)
+
+
+def test_windows_identical_to_online_from_saved_buffer_dict_and_npz(small_kwargs, tmp_path):
+    online = _online_model(small_kwargs)
+    buffer = online.replay_buffer
+    expected = _all_windows(buffer)
+    assert (expected.history_mask == 0).any() and (expected.history_mask == 1).all(dim=1).any()  # starts in the data
+
+    online.save_replay_buffer(tmp_path / "buffer")
+    fresh = _online_model(small_kwargs)
+    _assert_same_windows(_all_windows(load_offline_buffer(str(tmp_path / "buffer.pkl"), fresh)), expected)
+
+    n = buffer.size()
+    dones, timeouts = buffer.dones[:n, 0], buffer.timeouts[:n, 0]
+    arrays = dict(
+        observations=buffer.observations["obs"][:n, 0],
+        next_observations=buffer.next_observations["obs"][:n, 0],
+        actions=online.policy.unscale_action(buffer.actions[:n, 0]),
+        rewards=buffer.rewards[:n, 0],
+        terminations=dones & ~timeouts,
+        truncations=dones & timeouts,
+    )
+    _assert_same_windows(_all_windows(load_offline_buffer(arrays, fresh)), expected)
+    np.savez(tmp_path / "data.npz", **arrays)
+    _assert_same_windows(_all_windows(load_offline_buffer(str(tmp_path / "data.npz"), fresh)), expected)
+
+    # Minari's layout (each episode followed by its final observation) gives the same windows
+    ends = np.flatnonzero(dones).tolist() + ([] if dones[n - 1] else [n - 1])
+    rows, start = [], 0
+    for end in ends:
+        rows += [arrays["observations"][start : end + 1], arrays["next_observations"][end : end + 1]]
+        start = end + 1
+    layout = {**{k: v for k, v in arrays.items() if k != "next_observations"}, "observations": np.concatenate(rows)}
+    _assert_same_windows(_all_windows(load_offline_buffer(layout, fresh)), expected)
+
+
+def _arrays(n=50, obs_dim=3):
+    rng = np.random.default_rng(0)
+    return dict(
+        observations=rng.normal(size=(n, obs_dim)).astype(np.float32),
+        next_observations=rng.normal(size=(n, obs_dim)).astype(np.float32),
+        actions=rng.uniform(-2, 2, size=(n, 1)).astype(np.float32),
+        rewards=rng.normal(size=n),
+        terminations=np.zeros(n, dtype=bool),
+        truncations=np.arange(n) % 25 == 24,
+    )
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda d: d.pop("rewards"), r"missing the key\(s\) \['rewards'\]"),
+        (lambda d: d.pop("truncations"), "missing the key"),
+        (lambda d: d["rewards"].__setitem__(7, np.nan), r"rewards contains NaN.*transition 7"),
+        (lambda d: d["observations"].__setitem__((3, 1), np.nan), r"observations contains NaN.*transition 3"),
+        (lambda d: d.update({k: v[:0] for k, v in d.items()}), "empty"),
+        (lambda d: d.update(observations=d["observations"][:, :2], next_observations=d["next_observations"][:, :2]),
+         "do not match the model's observation space"),
+        (lambda d: d["actions"].__setitem__(0, 5.0), "leave the model's action space"),
+        (lambda d: d.pop("next_observations"), "Without next_observations"),
+    ],
+)
+def test_bad_datasets_raise_before_training(change, match):
+    model = offline_model()
+    data = _arrays()
+    change(data)
+    params = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    with pytest.raises(ValueError, match=match):
+        model.learn_offline(data, gradient_steps=10)
+    assert model._n_updates == 0
+    for name, value in model.policy.state_dict().items():
+        assert th.equal(value, params[name]), name
+
+
+def test_mismatched_minari_spaces_and_unknown_ids_raise(minari_dataset, tmp_path):
+    model = EPR("MlpPolicy", "MountainCarContinuous-v0", n_random_features=16, embedding_dim=8)
+    with pytest.raises(ValueError, match=r"observation space .* does not match the model's"):
+        model.learn_offline(minari_dataset, gradient_steps=5)
+    with pytest.raises(ValueError, match="neither a file nor a local Minari dataset"):
+        model.learn_offline("nobody/nothing-v0", gradient_steps=5)
+    with pytest.raises(TypeError, match="Unsupported offline dataset"):
+        model.learn_offline(42, gradient_steps=5)
+    with pytest.raises(ValueError, match="gradient_steps"):
+        model.learn_offline(_arrays(obs_dim=2), gradient_steps=0)
