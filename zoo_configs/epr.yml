@@ -8,8 +8,7 @@
 # Every env id that sb3_epr registers (and rl-zoo3's continuous-action classic NoVel ids) has an entry;
 # POMDP ids (NoVel, -pomdp) use a history window of L = 4. Discrete-action ids (CartPoleNoVel-v1, ...) are left
 # out: EPR is for Box actions.
-# Bonus: the elliptical bonus (coefficient 5.0 for DM Control in the paper) is not set here, EPR.__init__ takes no
-# bonus_coef yet.
+# Bonus: the elliptical bonus coefficient is the paper's (Table 5): 5.0 for DM Control, 0 (EPR's default) elsewhere.
 
 # --- classic control --------------------------------------------------------------------------------------------
 Pendulum-v1: &classic
@@ -76,6 +75,7 @@ ReacherNoVel-v5: *inverted_pomdp
 DMC-cheetah-run-v0: &dmc
   n_timesteps: !!float 2e5
   policy: 'MlpPolicy'
+  bonus_coef: 5.0
   learning_starts: 10000
   buffer_size: 200000
   batch_size: 256

@@ -11,7 +11,6 @@
 # Not in Table 5, so these are this package's choices: n_random_features 1024 (the critic's input width),
 # embedding_dim 256, learning_starts 10000, a history window of L = 4 for the POMDPs, 200K env steps (the
 # paper's MuJoCo budget, section 5.1; it does not state the DM Control budget).
-# The DM Control bonus coefficient 5.0 is NOT applied: EPR.__init__ takes no bonus_coef yet.
 # The paper evaluates every 5K steps over 10 episodes: pass --eval-freq 5000 --eval-episodes 10.
 
 # --- classic control --------------------------------------------------------------------------------------------
@@ -58,6 +57,7 @@ ReacherNoVel-v5: *paper_mujoco_pomdp
 # --- DM Control: Table 2 (dense and sparse), Table 4 (last 3 velocity dims masked) --------------------------------
 DMC-cheetah-run-v0: &paper_dmc
   <<: *paper_mujoco
+  bonus_coef: 5.0
   policy_kwargs: "dict(net_arch=dict(pi=[1024, 1024], f=[1024, 1024, 1024], g=[1024, 1024, 1024], qf=[1024]))"
 DMC-walker-run-v0: *paper_dmc
 DMC-walker-walk-v0: *paper_dmc

@@ -1,0 +1,104 @@
+"""benchmarks/compare.py: the grid on a real local Ray instance, resuming, and the rliable summary."""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import compare  # noqa: E402
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def test_grid_skips_mdp_envs_for_pomdp_only_algos():
+    runs = compare.grid(list(compare.ALGOS), ["Pendulum-v1", "PendulumNoVel-v1", "DMC-walker-run-pomdp-v0"], [0, 1])
+    assert ("sac_history", "Pendulum-v1", 0) not in runs and ("recurrent_ppo", "Pendulum-v1", 1) not in runs
+    assert ("recurrent_ppo", "PendulumNoVel-v1", 1) in runs and ("sac_history", "DMC-walker-run-pomdp-v0", 0) in runs
+    assert len(runs) == 2 * (4 + 6 + 6)
+    # every algorithm's config is a real file, and every run's arguments name it with the same eval protocol
+    spec = dict(algo="tqc", env="Pendulum-v1", seed=3, steps=10, eval_freq=5, eval_episodes=2, epr_config="x.yml")
+    arguments = compare.zoo_arguments({**spec, "threads": 1, "device": "cpu"}, "logs")
+    assert arguments[arguments.index("--conf-file") + 1] == str(compare.ALGOS["tqc"].config)
+    assert arguments[arguments.index("--eval-freq") + 1] == "5" and arguments[arguments.index("--eval-episodes") + 1] == "2"
+    assert all(spec.config.is_file() for spec in compare.ALGOS.values())
+
+
+def fake_run(algo: str, env_id: str, seed: int, curve: list[float]) -> dict:
+    return {
+        "algo": algo,
+        "env": env_id,
+        "seed": seed,
+        "timesteps": [100 * (i + 1) for i in range(len(curve))],
+        "mean_returns": curve,
+    }
+
+
+def test_summary_iqm_and_probability_of_improvement():
+    seeds = [0, 1, 2, 3]
+    results = {}
+    for seed in seeds:
+        for env_id, offset in (("A-v0", 0.0), ("B-v0", 100.0)):
+            epr = fake_run("epr", env_id, seed, [0.0, offset + 10.0 + seed])
+            sac = fake_run("sac", env_id, seed, [0.0, offset + seed - 10.0])
+            results[compare.run_key("epr", env_id, seed)] = epr
+            results[compare.run_key("sac", env_id, seed)] = sac
+    summary = compare.summarize(results, ["epr", "sac"], ["A-v0", "B-v0"], seeds, final_evals=1, reps=200)
+    # IQM of 10, 11, 12, 13 is the mean of the middle two
+    assert summary["per_env"]["A-v0"]["EPR"]["iqm"] == pytest.approx(11.5)
+    low, high = summary["per_env"]["A-v0"]["EPR"]["ci"]
+    assert 10.0 <= low <= 11.5 <= high <= 13.0
+    # EPR beats SAC on every seed of every env
+    assert summary["probability_of_improvement"]["EPR,SAC"]["value"] == pytest.approx(1.0)
+    assert summary["aggregate"]["EPR"]["iqm"]["value"] > summary["aggregate"]["SAC"]["iqm"]["value"]
+    assert summary["aggregate"]["EPR"]["n_envs"] == 2
+    # a run's score averages its last evaluations
+    assert compare.final_score(fake_run("epr", "A-v0", 0, [1.0, 2.0, 4.0]), 2) == pytest.approx(3.0)
+
+
+def test_two_run_grid_on_local_ray(tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# title\n\n{compare.README_START}\nold\n{compare.README_END}\n\nafter\n")
+    out = tmp_path / "grid"
+    command = [
+        sys.executable, str(ROOT / "benchmarks" / "compare.py"), "--algos", "epr", "sac", "--envs", "Pendulum-v1",
+        "--seeds", "0", "--steps", "200", "--eval-freq", "100", "--eval-episodes", "1", "--final-evals", "1",
+        "--params", "learning_starts:50", "batch_size:32", "--num-cpus", "2", "--reps", "100", "--out", str(out),
+        "--readme", str(readme),
+    ]  # fmt: skip
+    env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}  # a local instance
+    env["OMP_NUM_THREADS"] = "1"
+    first = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, env=env, timeout=400)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    assert "2 runs in the grid, 0 already done, 2 to run" in first.stdout
+    assert "Started a local Ray instance" in first.stdout + first.stderr
+
+    report = json.loads((out / "compare.json").read_text())
+    assert set(report["runs"]) == {"epr__Pendulum-v1__0", "sac__Pendulum-v1__0"}
+    for run in report["runs"].values():
+        assert run["timesteps"] == [100, 200] and len(run["mean_returns"]) == 2
+        assert all(np.isfinite(run["mean_returns"])) and run["wall_s"] > 0
+    table = (out / "compare.md").read_text()
+    rows = [line for line in table.splitlines() if line.startswith("| EPR |") or line.startswith("| SAC |")]
+    assert len(rows) == 2 and "Pendulum-v1" in table
+    epr_iqm = report["summary"]["per_env"]["Pendulum-v1"]["EPR"]["iqm"]
+    assert f"{epr_iqm:.1f}" in rows[0]
+    assert 0.0 <= report["summary"]["probability_of_improvement"]["EPR,SAC"]["value"] <= 1.0
+    for name in ("learning_curves.png", "aggregate.png", "probability_of_improvement.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == PNG_MAGIC and len(data) > 2000, name
+    text = readme.read_text()
+    assert "old" not in text and rows[0] in text and text.endswith(f"{compare.README_END}\n\nafter\n")
+
+    # resume: nothing is recomputed, the stored runs are reused as they are
+    stored = {p.name: p.read_text() for p in (out / "runs").glob("*.json")}
+    second = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, env=env, timeout=200)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "2 runs in the grid, 2 already done, 0 to run" in second.stdout
+    assert "Started a local Ray instance" not in second.stdout + second.stderr
+    assert {p.name: p.read_text() for p in (out / "runs").glob("*.json")} == stored
