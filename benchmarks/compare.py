@@ -188,6 +188,10 @@ def run_grid(specs: list[dict[str, Any]], out: pathlib.Path, args: argparse.Name
 
     import ray
 
+    # Ray starts its workers at nice 15 by default: on a shared machine they would get little CPU next to other
+    # jobs, unlike the same runs started by hand. Keep them at the driver's priority (set RAY_worker_niceness to
+    # change it; it applies to a local instance).
+    os.environ.setdefault("RAY_worker_niceness", "0")
     address = args.address or os.environ.get("RAY_ADDRESS")
     init_kwargs: dict[str, Any] = dict(include_dashboard=False, log_to_driver=args.verbose)
     if address:
