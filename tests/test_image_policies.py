@@ -12,6 +12,7 @@ import pytest
 import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.torch_layers import CombinedExtractor, NatureCNN
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from torch import nn
 
 import sb3_epr  # noqa: F401  (registers the pixel envs)
@@ -201,3 +202,21 @@ def test_buffer_stores_each_frame_once_as_uint8(setup, small_kwargs):
     images = samples.observations["image"] if isinstance(samples.observations, dict) else samples.observations
     assert images.dtype == th.uint8
     assert images.shape == (8, 4, 3, SIZE, SIZE)
+
+
+def test_dict_windows_with_vec_normalize(small_kwargs):
+    """The Dict windows are normalized by VecNormalize key by key (the goal), the image stays raw uint8."""
+    env = VecNormalize(DummyVecEnv([lambda: gym.make("FetchReachPixels-v4", width=SIZE, height=SIZE)]), norm_obs_keys=["goal"])
+    model = make_model("multi_input", small_kwargs, history_length=2, env=env)
+    model.learn(small_kwargs["learning_starts"] + 5)  # sampling windows through VecNormalize used to raise a KeyError
+    assert model._n_updates == 5
+    buffer = model.replay_buffer
+    batch_inds = np.array([10, 20, 30])  # inside the first 50-step episode: both steps of each window are valid
+    samples = buffer._get_samples(batch_inds, env=env, env_indices=np.zeros(3, dtype=int))
+    raw_goals = buffer.observations["goal"][np.stack([batch_inds - 1, batch_inds], axis=1), 0]  # (3, 2, 3)
+    rms = env.obs_rms["goal"]
+    expected = np.clip((raw_goals - rms.mean) / np.sqrt(rms.var + env.epsilon), -env.clip_obs, env.clip_obs)
+    np.testing.assert_allclose(samples.observations["goal"].numpy(), expected, rtol=1e-5, atol=1e-6)
+    assert samples.observations["image"].dtype == th.uint8
+    raw_images = buffer.observations["image"][np.stack([batch_inds - 1, batch_inds], axis=1), 0]
+    np.testing.assert_array_equal(samples.observations["image"].numpy(), raw_images)

@@ -232,12 +232,11 @@ class HistoryReplayBuffer(ReplayBuffer):
     def _gather_obs(
         self, positions: np.ndarray, env_inds: np.ndarray, mask: np.ndarray, env: VecNormalize | None
     ) -> ObsArrays:
-        out = {}
-        for key, array in self.observations.items():
-            values = array[positions, env_inds[:, None]]
-            values = self._normalize_obs_arrays({key: values}, env)[key]
+        gathered = {key: array[positions, env_inds[:, None]] for key, array in self.observations.items()}
+        # All the keys at once: VecNormalize.normalize_obs of a Dict space reads every key it normalizes
+        out = self._normalize_obs_arrays(gathered, env)
+        for values in out.values():
             values[~mask] = 0
-            out[key] = values
         return out
 
     def _next_obs(self, batch_inds: np.ndarray, env_inds: np.ndarray) -> ObsArrays:
