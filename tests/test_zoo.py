@@ -158,7 +158,8 @@ def test_optimize_journal_storage_and_load_trial(tmp_path):
 
     # train with trial 1's hyper-parameters, read back from the storage through the EPR converter
     run(zoo_command("train", *common, "--storage", str(journal), "--study-name", "epr-pendulum", "--trial-id", "1"), tmp_path)
-    config = load_saved_config(tmp_path / "logs" / "epr" / "Pendulum-v1_1" / "Pendulum-v1" / "config.yml")
+    (config_path,) = (tmp_path / "logs" / "epr").glob("Pendulum-v1_*/Pendulum-v1/config.yml")  # the training run
+    config = load_saved_config(config_path)
     assert config["learning_rate"] == study.trials[1].params["learning_rate"]
     assert config["batch_size"] == 2 ** study.trials[1].params["batch_size_pow"]
     assert config["policy_kwargs"]["net_arch"] == NET_ARCHS[study.trials[1].params["net_arch"]]
@@ -171,6 +172,8 @@ def test_two_workers_share_one_rdb_study(tmp_path):
         "--n-trials", "1", "--n-evaluations", "1", "--storage", url, "--study-name", "shared", "--no-optim-plots",
         "-params", "learning_starts:40",
     )  # fmt: skip
+    # create the study (and the schema) once, as one would before starting workers on several machines
+    optuna.create_study(storage=url, study_name="shared", direction="maximize")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     workers = []
     for index in range(2):
