@@ -146,13 +146,16 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--eval-freq", type=int, default=2_000)
-    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
     parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "learning.json")
+    parser.add_argument("--merge", nargs="*", type=pathlib.Path, default=[], help="add the runs of these result files")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, Any]] = json.loads(args.out.read_text())["runs"] if args.out.exists() else {}
+    for path in args.merge:
+        results.update(json.loads(path.read_text())["runs"])
     config = {"steps": args.steps, "eval_freq": args.eval_freq, "eval_episodes": args.eval_episodes}
     for name in args.runs:
         for seed in args.seeds:
