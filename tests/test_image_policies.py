@@ -43,6 +43,11 @@ def make_model(
     return EPR(policy, env, history_length=history_length, **options)
 
 
+def unbatch(obs: Any) -> Any:
+    """The observation of the first env of a VecEnv."""
+    return {key: value[0] for key, value in obs.items()} if isinstance(obs, dict) else obs[0]
+
+
 def conv_weights(module: nn.Module) -> list[th.Tensor]:
     return [param for sub in module.modules() if isinstance(sub, nn.Conv2d) for param in sub.parameters()]
 
@@ -60,8 +65,7 @@ def test_learn_on_pixels_trains_the_encoder(setup, small_kwargs):
     assert all(not th.equal(b, a) for b, a in zip(before, conv_weights(model.policy), strict=True))
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
     # the env's own episodes (50 steps) run through predict with the window as state
-    eval_env = gym.make(SETUPS[setup][0], width=SIZE, height=SIZE)
-    mean_return, _ = evaluate_policy(model, eval_env, n_eval_episodes=1)
+    mean_return, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=1)
     assert -50.0 <= mean_return <= 0.0  # FetchReach's sparse reward: -1 per step away from the goal
 
 
@@ -89,17 +93,20 @@ def test_conv_encoder_is_shared_across_window_steps(setup, small_kwargs):
     length = 4
     model = make_model(setup, small_kwargs, history_length=length)
     policy = model.policy
-    # one encoder: the same conv weights as a model with L = 1, all of them in the per-step extractor
-    single = make_model(setup, small_kwargs, history_length=1)
-    assert [w.shape for w in conv_weights(policy)] == [w.shape for w in conv_weights(single.policy)]
+    # one encoder for the L steps: the conv weights of the policy are those of a single per-step extractor
+    _, _, extractor, extractor_kwargs = SETUPS[setup]
+    reference = extractor(policy.observation_space, **extractor_kwargs)
+    assert [w.shape for w in conv_weights(policy)] == [w.shape for w in conv_weights(reference)]
     assert len(conv_weights(policy)) == len(conv_weights(policy.features_extractor)) == 6
 
-    # a window whose first and last frames are the same image, with distinct frames in between
-    env = gym.make(SETUPS[setup][0], width=SIZE, height=SIZE)
-    frames = [env.reset(seed=0)[0]]
-    for _ in range(length - 2):
-        frames.append(env.step(env.action_space.sample())[0])
-    frames.append(frames[0])
+    # a window whose first and last frames are the same (real) image, with other images in between
+    first = unbatch(model.get_env().reset())
+    image = first["image"] if isinstance(first, dict) else first
+
+    def with_image(new_image: np.ndarray) -> Any:
+        return {**first, "image": new_image} if isinstance(first, dict) else new_image
+
+    frames = [first, with_image(255 - image), with_image(np.roll(image, SIZE // 2, axis=2)), first]
 
     def stack(items: list[Any]) -> Any:
         if isinstance(items[0], dict):
@@ -130,15 +137,15 @@ def test_save_load_same_deterministic_actions(setup, small_kwargs, tmp_path):
     model = make_model(setup, small_kwargs, history_length=3)
     model.learn(small_kwargs["learning_starts"] + 30)
     model.save(tmp_path / "epr_pixels")
-    env_id = SETUPS[setup][0]
-    loaded = EPR.load(tmp_path / "epr_pixels", env=gym.make(env_id, width=SIZE, height=SIZE), device="cpu")
+    loaded = EPR.load(tmp_path / "epr_pixels", device="cpu")
     assert type(loaded.policy.features_extractor) is SETUPS[setup][2]
     saved = model.policy.state_dict()
     for name, value in loaded.policy.state_dict().items():
         assert th.equal(value, saved[name]), name
 
-    env = gym.make(env_id, width=SIZE, height=SIZE)
-    obs, _ = env.reset(seed=3)
+    vec_env = model.get_env()
+    vec_env.seed(3)
+    obs = vec_env.reset()
     state_a = state_b = None
     start = np.array([True])
     actions = []
@@ -147,7 +154,7 @@ def test_save_load_same_deterministic_actions(setup, small_kwargs, tmp_path):
         action_b, state_b = loaded.predict(obs, state=state_b, episode_start=start, deterministic=True)
         np.testing.assert_array_equal(action_a, action_b)
         actions.append(action_a)
-        obs, *_ = env.step(action_a)
+        obs, *_ = vec_env.step(action_a)
         start = np.array([False])
     assert np.ptp(np.array(actions), axis=0).max() > 0  # the actions follow the frames (not a constant)
 
@@ -175,21 +182,20 @@ def test_buffer_stores_each_frame_once_as_uint8(setup, small_kwargs):
     env_id = SETUPS[setup][0]
     n_steps, capacity = 110, 500  # two 50-step episodes and a part of the third; storage only, no updates
 
-    def build(history_length: int) -> EPR:
-        env = RecordObservations(gym.make(env_id, width=SIZE, height=SIZE))
-        options = dict(buffer_size=capacity, optimize_memory_usage=True, learning_starts=n_steps)
-        return make_model(setup, small_kwargs, history_length, env=env, **options)
-
-    model = build(history_length=4)
+    env = RecordObservations(gym.make(env_id, width=SIZE, height=SIZE))
+    options = dict(buffer_size=capacity, optimize_memory_usage=True, learning_starts=n_steps)
+    model = make_model(setup, small_kwargs, history_length=4, env=env, **options)
     buffer = model.replay_buffer
     frames = buffer.observations["image" if setup == "multi_input" else "obs"]
     assert frames.dtype == np.uint8
     assert frames.shape == (capacity, 1, 3, SIZE, SIZE)
     assert buffer.next_observations == {}  # o_{t+1} is read from the next slot, not stored twice
     assert frames.nbytes == capacity * 3 * SIZE * SIZE
-    assert sum(a.nbytes for a in buffer.observations.values()) == sum(
-        a.nbytes for a in build(history_length=1).replay_buffer.observations.values()
+    buffer_class = type(buffer)
+    single = buffer_class(
+        capacity, buffer.observation_space, buffer.action_space, optimize_memory_usage=True, history_length=1
     )
+    assert sum(a.nbytes for a in buffer.observations.values()) == sum(a.nbytes for a in single.observations.values())
 
     model.learn(n_steps)
     record = model.env.envs[0].env.record  # type: ignore[union-attr]
