@@ -129,7 +129,7 @@ def test_train_then_enjoy(tmp_path, capsys, monkeypatch):
     assert rl_zoo3.ALGOS["epr"] is not EPR  # enjoy registered the buffer-free loader
 
 
-def test_optimize_journal_storage_and_load_trial(tmp_path):
+def test_optimize_journal_storage_and_load_trial(tmp_path, monkeypatch):
     journal = tmp_path / "optuna" / "epr.log"
     common = ["--algo", "epr", "--env", "Pendulum-v1", "-n", "150", "-f", "logs", "--eval-episodes", "1"]
     run(
@@ -156,8 +156,11 @@ def test_optimize_journal_storage_and_load_trial(tmp_path):
     assert len(finished) == 2
     assert list((tmp_path / "logs" / "epr").glob("report_Pendulum-v1_2-trials-150-*.csv"))
 
-    # train with trial 1's hyper-parameters, read back from the storage through the EPR converter
-    run(zoo_command("train", *common, "--storage", str(journal), "--study-name", "epr-pendulum", "--trial-id", "1"), tmp_path)
+    # train (in this process) with trial 1's hyper-parameters, read back from the storage through the EPR converter
+    monkeypatch.chdir(tmp_path)
+    zoo.main(
+        ["train", *common, "--storage", str(journal), "--study-name", "epr-pendulum", "--trial-id", "1", "--num-threads", "1"]
+    )
     (config_path,) = (tmp_path / "logs" / "epr").glob("Pendulum-v1_*/Pendulum-v1/config.yml")  # the training run
     config = load_saved_config(config_path)
     assert config["learning_rate"] == study.trials[1].params["learning_rate"]
