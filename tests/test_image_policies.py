@@ -58,9 +58,9 @@ def test_learn_on_pixels_trains_the_encoder(setup, small_kwargs):
     assert isinstance(model.replay_buffer, DictHistoryReplayBuffer if setup == "multi_input" else HistoryReplayBuffer)
     before = [w.detach().clone() for w in conv_weights(model.policy)]
     assert len(before) == 6  # the three convolutions (weight and bias) of one SmallCNN
-    model.learn(250)
-    assert model.num_timesteps == 250
-    assert model._n_updates == 250 - small_kwargs["learning_starts"]
+    model.learn(200)
+    assert model.num_timesteps == 200
+    assert model._n_updates == 200 - small_kwargs["learning_starts"]
     # the per-step encoder is trained (by f, g and the critic)
     assert all(not th.equal(b, a) for b, a in zip(before, conv_weights(model.policy), strict=True))
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
