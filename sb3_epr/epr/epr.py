@@ -339,6 +339,10 @@ class EPR(OffPolicyAlgorithm):
                 f"EPR needs a HistoryReplayBuffer (it samples history windows), got {self.replay_buffer_class.__name__}"
             )
         self.replay_buffer_kwargs = {**self.replay_buffer_kwargs, "history_length": self.history_length}
+        if "optimizer_kwargs" not in self.policy_kwargs and self.device.type in ("cpu", "cuda"):
+            # Fused Adam: one kernel per step instead of a loop over parameters (+17% updates/s at the paper's
+            # sizes on CPU, see benchmarks/speed.py); pass optimizer_kwargs={} in policy_kwargs to opt out
+            self.policy_kwargs = {**self.policy_kwargs, "optimizer_kwargs": {"fused": True}}
         self.policy_kwargs = {
             **self.policy_kwargs,
             "history_length": self.history_length,

@@ -1,0 +1,224 @@
+"""
+Speed benchmark: gradient updates per second of EPR and SB3 SAC, FLOPs of one EPR update at the paper's sizes
+against the machine's matmul rate at the same shapes, and replay-buffer bytes per stored step.
+
+    python benchmarks/speed.py                 # prints the tables, writes benchmarks/results/speed.json
+    python benchmarks/speed.py --device cuda   # on a GPU
+
+1. Equal widths: EPR and SAC on Pendulum-v1, batch 256, actor (256, 256); SAC's critic (256, 256), EPR's f and g
+   (256, 256) with the default d=64, n=256 and W3 width 128. Both are measured in one process, interleaved
+   round by round, and the ratio is taken per round (the median is reported).
+2. The paper's sizes: f and g (1024, 1024, 1024), n = 1024, critic W3 width 1024, actor (256, 256), batch 256 (and
+   d = 256, which the paper does not give). The FLOPs of one update are counted with
+   ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, forward and backward). The shapes of every matmul of one
+   update are recorded, and the same matmuls are then timed alone: their FLOPs over that time is the machine's
+   rate at those shapes. The fraction of that rate that a whole update reaches is counted FLOPs / update time /
+   matmul rate. SAC at width 1024 (actor (256, 256), critic (1024, 1024, 1024)) is measured the same way for scale.
+3. Buffer bytes per stored step for L = 1 and L = 8, against SB3's ReplayBuffer (Pendulum-v1 and HalfCheetah-v5
+   spaces).
+"""
+
+import argparse
+import json
+import pathlib
+import statistics
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.buffers import ReplayBuffer
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import FlopCounterMode
+
+from sb3_epr import EPR
+from sb3_epr.common.buffers import HistoryReplayBuffer
+
+RESULTS = pathlib.Path(__file__).parent / "results"
+PAPER_EPR = dict(
+    embedding_dim=256,
+    n_random_features=1024,
+    policy_kwargs=dict(net_arch=dict(pi=[256, 256], f=[1024, 1024, 1024], g=[1024, 1024, 1024], qf=[1024])),
+)
+PAPER_SAC = dict(policy_kwargs=dict(net_arch=dict(pi=[256, 256], qf=[1024, 1024, 1024])))
+
+
+def filled(model: BaseAlgorithm, steps: int = 600) -> BaseAlgorithm:
+    """Fill the buffer with random steps (learning_starts above steps: no update happens)."""
+    model.learn(steps)
+    return model
+
+
+def updates_per_second(model: BaseAlgorithm, n_updates: int) -> float:
+    if th.cuda.is_available() and model.device.type == "cuda":
+        th.cuda.synchronize()
+    start = time.perf_counter()
+    model.train(n_updates, 256)
+    if th.cuda.is_available() and model.device.type == "cuda":
+        th.cuda.synchronize()
+    return n_updates / (time.perf_counter() - start)
+
+
+def equal_widths(device: str, rounds: int, n_updates: int) -> dict[str, Any]:
+    epr = filled(EPR("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=device))
+    sac = filled(
+        SAC("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=device, policy_kwargs=dict(net_arch=[256, 256]))
+    )
+    epr.train(5, 256)  # warm up
+    sac.train(5, 256)
+    epr_rates, sac_rates = [], []
+    for _ in range(rounds):
+        epr_rates.append(updates_per_second(epr, n_updates))
+        sac_rates.append(updates_per_second(sac, n_updates))
+    ratios = [e / s for e, s in zip(epr_rates, sac_rates, strict=True)]
+    return {
+        "epr_updates_per_s": statistics.median(epr_rates),
+        "sac_updates_per_s": statistics.median(sac_rates),
+        "ratio_median": statistics.median(ratios),
+        "ratios": ratios,
+        "rounds": rounds,
+        "updates_per_round": n_updates,
+    }
+
+
+class MatmulRecorder(TorchDispatchMode):
+    """Records the operand shapes of every mm/addmm/bmm called inside it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+        name = func.overloadpacket.__name__
+        if name in ("mm", "addmm", "bmm"):
+            a, b = (args[1], args[2]) if name == "addmm" else (args[0], args[1])
+            self.calls.append((name, tuple(a.shape), tuple(b.shape)))
+        return func(*args, **(kwargs or {}))
+
+
+def matmul_rate(calls: list[tuple[str, tuple[int, ...], tuple[int, ...]]], device: str, repeats: int) -> dict[str, float]:
+    """Time the same matmuls alone: FLOPs / s at the update's own shapes."""
+    operands = [(th.randn(a, device=device), th.randn(b, device=device)) for _, a, b in calls]
+    flops = sum(2 * np.prod(a.shape) * b.shape[-1] for a, b in operands)
+
+    def run() -> None:
+        for a, b in operands:
+            th.matmul(a, b)
+
+    run()
+    best = float("inf")
+    for _ in range(repeats):
+        if device == "cuda":
+            th.cuda.synchronize()
+        start = time.perf_counter()
+        run()
+        if device == "cuda":
+            th.cuda.synchronize()
+        best = min(best, time.perf_counter() - start)
+    return {"matmul_flops": float(flops), "matmul_seconds": best, "matmul_gflops_per_s": flops / best / 1e9}
+
+
+def paper_sizes(name: str, model: BaseAlgorithm, device: str, n_updates: int, repeats: int) -> dict[str, Any]:
+    model.train(2, 256)  # warm up
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model.train(1, 256)
+    update_flops = counter.get_total_flops()
+    recorder = MatmulRecorder()
+    with recorder:
+        model.train(1, 256)
+    rate = matmul_rate(recorder.calls, device, repeats)
+    times = []
+    for _ in range(repeats):
+        times.append(1.0 / updates_per_second(model, n_updates))
+    update_seconds = min(times)
+    achieved = update_flops / update_seconds / 1e9
+    return {
+        "model": name,
+        "update_gflop": update_flops / 1e9,
+        "update_seconds": update_seconds,
+        "achieved_gflops_per_s": achieved,
+        **rate,
+        "fraction_of_matmul_rate": achieved / rate["matmul_gflops_per_s"],
+        "n_matmuls": len(recorder.calls),
+    }
+
+
+def buffer_bytes(env_id: str) -> dict[str, Any]:
+    env = gym.make(env_id)
+    size = 10_000
+
+    def nbytes(buffer: Any) -> int:
+        total = 0
+        for value in vars(buffer).values():
+            if isinstance(value, np.ndarray):
+                total += value.nbytes
+            elif isinstance(value, dict):
+                total += sum(v.nbytes for v in value.values() if isinstance(v, np.ndarray))
+        return total
+
+    sb3 = nbytes(ReplayBuffer(size, env.observation_space, env.action_space, "cpu")) / size
+    row: dict[str, Any] = {"env": env_id, "sb3_replay_buffer": sb3}
+    for length in (1, 8):
+        ours = nbytes(HistoryReplayBuffer(size, env.observation_space, env.action_space, "cpu", history_length=length))
+        row[f"history_L{length}"] = ours / size
+        row[f"ratio_L{length}"] = ours / size / sb3
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is robust on a shared machine)")
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--updates", type=int, default=100, help="updates per round at equal widths")
+    parser.add_argument("--paper-updates", type=int, default=5, help="updates per timing at the paper's sizes")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--skip-paper", action="store_true")
+    parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "speed.json")
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+
+    result: dict[str, Any] = {"device": args.device, "torch_threads": th.get_num_threads(), "torch": th.__version__}
+    result["equal_widths"] = equal_widths(args.device, args.rounds, args.updates)
+    eq = result["equal_widths"]
+    print(f"\nEqual widths (Pendulum-v1, batch 256, {th.get_num_threads()} torch threads, {args.device})")
+    print(f"{'algorithm':12s} {'updates/s':>10s}")
+    print(f"{'EPR':12s} {eq['epr_updates_per_s']:10.1f}")
+    print(f"{'SAC':12s} {eq['sac_updates_per_s']:10.1f}")
+    print(f"EPR / SAC per round: {[round(r, 3) for r in eq['ratios']]}, median {eq['ratio_median']:.3f}")
+
+    if not args.skip_paper:
+        rows = []
+        epr = filled(EPR("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=args.device, **PAPER_EPR))
+        rows.append(paper_sizes("EPR (paper sizes)", epr, args.device, args.paper_updates, args.repeats))
+        del epr
+        sac = filled(SAC("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=args.device, **PAPER_SAC))
+        rows.append(paper_sizes("SAC (critic 1024x3)", sac, args.device, args.paper_updates, args.repeats))
+        result["paper_sizes"] = rows
+        print("\nPaper sizes: FLOPs of one update against the matmul rate at the same shapes")
+        print(f"{'model':22s} {'GFLOP':>7s} {'s/update':>9s} {'GFLOP/s':>8s} {'matmul GFLOP/s':>15s} {'fraction':>9s}")
+        for row in rows:
+            print(
+                f"{row['model']:22s} {row['update_gflop']:7.2f} {row['update_seconds']:9.3f} "
+                f"{row['achieved_gflops_per_s']:8.1f} {row['matmul_gflops_per_s']:15.1f} {row['fraction_of_matmul_rate']:9.2f}"
+            )
+
+    result["buffer_bytes_per_step"] = [buffer_bytes("Pendulum-v1"), buffer_bytes("HalfCheetah-v5")]
+    print("\nReplay buffer bytes per stored step")
+    print(f"{'env':16s} {'SB3 ReplayBuffer':>17s} {'History L=1':>12s} {'History L=8':>12s} {'ratio L=8':>10s}")
+    for row in result["buffer_bytes_per_step"]:
+        print(
+            f"{row['env']:16s} {row['sb3_replay_buffer']:17.1f} {row['history_L1']:12.1f} {row['history_L8']:12.1f} "
+            f"{row['ratio_L8']:10.3f}"
+        )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
