@@ -102,6 +102,7 @@ def summarize(results: dict[str, dict[str, Any]], runs: list[str]) -> list[dict[
             continue
         last = np.array([r["mean_returns"][-1] for r in done])
         best = np.array([max(r["mean_returns"]) for r in done])
+        area = np.array([np.mean(r["mean_returns"]) for r in done])  # mean over the evaluations: learning speed
         rows.append(
             {
                 "run": name,
@@ -109,6 +110,7 @@ def summarize(results: dict[str, dict[str, Any]], runs: list[str]) -> list[dict[
                 "final_mean": float(last.mean()),
                 "final_std": float(last.std()),
                 "best_mean": float(best.mean()),
+                "mean_over_evals": float(area.mean()),
                 "wall_s_mean": float(np.mean([r["wall_s"] for r in done])),
             }
         )
@@ -168,11 +170,14 @@ def main() -> None:
             args.out.write_text(json.dumps({"summary": rows, "runs": results}, indent=1))
     rows = summarize(results, list(RUNS))
     args.out.write_text(json.dumps({"summary": rows, "runs": results}, indent=1))
-    print(f"\n{'run':28s} {'seeds':>5s} {'final mean':>11s} {'final std':>10s} {'best mean':>10s} {'wall s':>8s}")
+    print(
+        f"\n{'run':28s} {'seeds':>5s} {'final mean':>11s} {'final std':>10s} {'best mean':>10s} {'mean of evals':>14s}"
+        f" {'wall s':>8s}"
+    )
     for row in rows:
         print(
             f"{row['run']:28s} {row['seeds']:5d} {row['final_mean']:11.1f} {row['final_std']:10.1f} "
-            f"{row['best_mean']:10.1f} {row['wall_s_mean']:8.0f}"
+            f"{row['best_mean']:10.1f} {row['mean_over_evals']:14.1f} {row['wall_s_mean']:8.0f}"
         )
     if results:
         plot(results, args.out.with_suffix(".png"))

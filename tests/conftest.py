@@ -24,3 +24,13 @@ def pytest_configure(config):
     import torch
 
     torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def _free_render_contexts():
+    """Free the OpenGL contexts of the test's envs before the next test: MuJoCo's EGL ``free()`` releases the
+    thread's current context, so a viewer garbage-collected in the middle of another test would blank its frames."""
+    yield
+    import gc
+
+    gc.collect()

@@ -225,6 +225,24 @@ class PixelGoalEnv(gym.Env):
         super().close()
 
 
+class CurrentContextRender(gym.Wrapper):
+    """
+    Make this env's OpenGL context current before each ``render()``.
+
+    Gymnasium's offscreen viewer makes its context current only when it is created, and freeing a viewer releases
+    the current context. With several MuJoCo envs in one process (an env and its eval env, or consecutive tests),
+    an env would otherwise render into another env's context, or into none: black frames.
+
+    :param env: (wrapped) Gymnasium MuJoCo env rendering with ``env.unwrapped.mujoco_renderer``
+    """
+
+    def render(self) -> Any:
+        renderer = getattr(self.env.unwrapped, "mujoco_renderer", None)
+        if renderer is not None:
+            renderer._get_viewer("rgb_array").make_context_current()
+        return self.env.render()
+
+
 def _check_render_mode(render_mode: str | None) -> None:
     if render_mode not in (None, "rgb_array"):
         raise ValueError(f"Pixel envs render offscreen, render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -256,6 +274,7 @@ def _wrap_pixels(
 ) -> gym.Env:
     if fast_render:
         set_fast_rendering(env)
+    env = CurrentContextRender(env)
     env = GoalDistanceInfo(env, position_fn=position_fn, goal_fn=goal_fn)
     env = AddRenderObservation(env, render_only=image_only, render_key="pixels")
     env = GoalImageObservation(env, goal_fn=goal_fn, image_only=image_only, flip_vertical=flip_vertical)
