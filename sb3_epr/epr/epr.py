@@ -340,8 +340,8 @@ class EPR(OffPolicyAlgorithm):
             )
         self.replay_buffer_kwargs = {**self.replay_buffer_kwargs, "history_length": self.history_length}
         if "optimizer_kwargs" not in self.policy_kwargs and self.device.type in ("cpu", "cuda"):
-            # Fused Adam: one kernel per step instead of a loop over parameters (+17% updates/s at the paper's
-            # sizes on CPU, see benchmarks/speed.py); pass optimizer_kwargs={} in policy_kwargs to opt out
+            # Fused Adam: one kernel per step instead of a loop over the parameters (faster updates, most at the
+            # paper's sizes); pass optimizer_kwargs={} in policy_kwargs to opt out
             self.policy_kwargs = {**self.policy_kwargs, "optimizer_kwargs": {"fused": True}}
         self.policy_kwargs = {
             **self.policy_kwargs,
