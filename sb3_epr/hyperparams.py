@@ -67,5 +67,5 @@ def sample_epr_params(trial: optuna.Trial, n_actions: int, n_envs: int, addition
         "net_arch": trial.suggest_categorical("net_arch", list(NET_ARCHS)),
     }
     trial.set_user_attr("gamma", 1 - one_minus_gamma)
-    trial.set_user_attr("batch_size", 2 ** params["batch_size_pow"])
+    trial.set_user_attr("batch_size", 2 ** int(params["batch_size_pow"]))  # type: ignore[call-overload]
     return convert_epr_params(params)

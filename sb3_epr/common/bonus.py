@@ -285,7 +285,7 @@ class OptimismBonusCallback(BaseCallback):
 
     # ------------------------------------------------------------------ Sigma
     def _phi_of_samples(self, samples: Any) -> th.Tensor:
-        policy = self.model.policy
+        policy: Any = self.model.policy
         history = policy.history_features(samples.observations, samples.history_actions, samples.history_mask)
         return policy.phi(policy.embed_history(history, samples.actions, target=True))
 
@@ -293,7 +293,7 @@ class OptimismBonusCallback(BaseCallback):
     def rebuild(self, chunk_size: int = 4096) -> None:
         """Sigma from the replay buffer with the current target f (every stored step if there are at most M)."""
         assert self.bonus is not None
-        buffer = self.model.replay_buffer
+        buffer: Any = self.model.replay_buffer  # type: ignore[attr-defined]
         positions = buffer._valid_positions()
         n_envs = buffer.n_envs
         n_stored = len(positions) * n_envs

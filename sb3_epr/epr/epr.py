@@ -592,7 +592,7 @@ class EPR(OffPolicyAlgorithm):
             if callback is None:
                 callback = bonus_callback
             else:
-                callback = [*callback, bonus_callback] if isinstance(callback, list) else [callback, bonus_callback]
+                callback = [*callback, bonus_callback] if isinstance(callback, list) else [callback, bonus_callback]  # type: ignore[list-item]
         return super()._init_callback(callback, progress_bar)
 
     def learn_offline(

@@ -192,7 +192,7 @@ def _from_sb3_buffer(buffer: ReplayBuffer) -> dict[str, Any]:
     unwrap = isinstance(buffer, HistoryReplayBuffer) and not buffer.is_dict
     if unwrap:
         obs_store = obs_store["obs"]  # type: ignore[index]
-        next_store = next_store.get("obs") if isinstance(next_store, dict) else next_store  # type: ignore[union-attr]
+        next_store = next_store.get("obs") if isinstance(next_store, dict) else next_store  # type: ignore[union-attr,assignment]
     optimize = bool(getattr(buffer, "optimize_memory_usage", False))
     if optimize:
         raise ValueError(
@@ -307,7 +307,7 @@ def load_offline_buffer(dataset: Any, model: "EPR") -> HistoryReplayBuffer:
     buffer_class = model.replay_buffer_class if isinstance(model.replay_buffer_class, type) else HistoryReplayBuffer
     kwargs = {k: v for k, v in (model.replay_buffer_kwargs or {}).items() if k not in ("history_length",)}
     kwargs.pop("optimize_memory_usage", None)
-    buffer: HistoryReplayBuffer = buffer_class(  # type: ignore[call-arg]
+    buffer: HistoryReplayBuffer = buffer_class(  # type: ignore[call-arg,assignment]
         max(n_steps, 2),
         model.observation_space,
         action_space,
