@@ -253,6 +253,7 @@ class EPRPolicy(BasePolicy):
         # One per-step encoder, shared by f, g and the actor
         check_image_size(self.observation_space, self.features_extractor_class)
         self.features_extractor = self.make_features_extractor()
+        self._extractor_has_params = any(True for _ in self.features_extractor.parameters())
         step_dim = self.features_extractor.features_dim
         length = self.history_length
         self.history_dim = length * step_dim + (length - 1) * action_dim + (length if length > 1 else 0)
@@ -390,7 +391,7 @@ class EPRPolicy(BasePolicy):
 
     def actor_input(self, history: th.Tensor) -> th.Tensor:
         """The actor reads the window; a learned per-step encoder (CNN) is trained by f, g and the critic only."""
-        return history.detach() if any(True for _ in self.features_extractor.parameters()) else history
+        return history.detach() if self._extractor_has_params else history
 
     # ------------------------------------------------------------------ acting
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
