@@ -527,22 +527,27 @@ class EPR(OffPolicyAlgorithm):
             logs["ent_coef"].append(ent_coef.detach().reshape(()))
 
             # 3. Critic on phi, TD target from the target f and the target heads
+            use_bonus = self.reward_bonus is not None and self.bonus_coef_value != 0.0
             with th.no_grad():
+                # phi(x_t, a_t) from the target f: read by the bonus and, when detached, by the critic
+                phi_target = (
+                    policy.phi(policy.embed_history(history, data.actions, target=True))
+                    if use_bonus or not self.critic_trains_encoder
+                    else None
+                )
                 next_actions, next_log_prob = self.actor.action_log_prob(policy.actor_input(next_history))
                 next_q = policy.q_values(next_history, next_actions, target_encoder=True, target_critic=True)
                 next_q = next_q.min(dim=1, keepdim=True).values - ent_coef * next_log_prob.reshape(-1, 1)
                 rewards = data.rewards
-                if self.reward_bonus is not None and self.bonus_coef_value != 0.0:
-                    bonus = self.reward_bonus(policy.phi(policy.embed_history(history, data.actions, target=True)))
+                if use_bonus:
+                    assert self.reward_bonus is not None and phi_target is not None
+                    bonus = self.reward_bonus(phi_target)
                     bonus_logs.append(bonus.detach())
                     rewards = rewards + self.bonus_coef_value * bonus.reshape(-1, 1)
                 target_q = rewards + (1 - data.dones) * self.gamma * next_q
 
-            if self.critic_trains_encoder:
-                phi = policy.phi(f_normalized)
-            else:
-                with th.no_grad():
-                    phi = policy.phi(policy.embed_history(history, data.actions, target=True))
+            phi = policy.phi(f_normalized) if self.critic_trains_encoder else phi_target
+            assert phi is not None
             current_q = self.critic(phi)
             critic_loss = 0.5 * F.mse_loss(current_q, target_q.expand_as(current_q), reduction="none").mean(0).sum()
             logs["critic"].append(critic_loss.detach())
