@@ -149,19 +149,21 @@ def _from_arrays(data: dict[str, Any]) -> dict[str, Any]:
     )
 
 
+def _concatenate(values: list[Any]) -> Obs:
+    """Concatenate arrays (or dicts of arrays, key by key) along the time axis."""
+    if isinstance(values[0], dict):
+        return {key: np.concatenate([value[key] for value in values]) for key in values[0]}
+    return np.concatenate(values)
+
+
 def _from_minari(dataset: Any) -> dict[str, Any]:
     episodes = list(dataset.iterate_episodes())
     if not episodes or sum(len(episode.actions) for episode in episodes) == 0:
         raise ValueError(f"The Minari dataset {getattr(dataset, 'spec', dataset)} is empty (0 transitions)")
 
-    def cat(values: list[Any]) -> Obs:
-        if isinstance(values[0], dict):
-            return {key: np.concatenate([value[key] for value in values]) for key in values[0]}
-        return np.concatenate(values)
-
     arrays = _from_arrays(
         dict(
-            observations=cat([episode.observations for episode in episodes]),
+            observations=_concatenate([episode.observations for episode in episodes]),
             actions=np.concatenate([episode.actions for episode in episodes]),
             rewards=np.concatenate([episode.rewards for episode in episodes]),
             terminations=np.concatenate([episode.terminations for episode in episodes]),
@@ -212,15 +214,10 @@ def _from_sb3_buffer(buffer: ReplayBuffer) -> dict[str, Any]:
         parts["term"].append(dones & ~timeouts)
         parts["trunc"].append(trunc)
 
-    def cat(values: list[Any]) -> Obs:
-        if isinstance(values[0], dict):
-            return {key: np.concatenate([value[key] for value in values]) for key in values[0]}
-        return np.concatenate(values)
-
     arrays = _from_arrays(
         dict(
-            observations=cat(parts["observations"]),
-            next_observations=cat(parts["next_observations"]),
+            observations=_concatenate(parts["observations"]),
+            next_observations=_concatenate(parts["next_observations"]),
             actions=np.concatenate(parts["actions"]),
             rewards=np.concatenate(parts["rewards"]),
             terminations=np.concatenate(parts["term"]),
