@@ -76,18 +76,21 @@ def test_negative_ridge_raises_before_training():
         OptimismBonusCallback(refresh_interval=0)
 
 
-def _attached_model(small_kwargs, **kwargs):
+def _attached_model(small_kwargs, pessimistic=None, **kwargs):
     model = EPR("MlpPolicy", "Pendulum-v1", seed=0, **{**small_kwargs, "learning_starts": 100}, **kwargs)
     model.learn(150)  # fills the buffer, the callback is removed again at the end of learn()
-    callback = OptimismBonusCallback()
+    callback = OptimismBonusCallback(pessimistic=pessimistic)
     callback.init_callback(model)
     return model, callback
 
 
-def test_td_target_contains_r_plus_beta_b(small_kwargs):
+@pytest.mark.parametrize("lcb", [False, True], ids=["ucb", "lcb"])
+def test_td_target_contains_r_plus_beta_b(small_kwargs, lcb):
+    """UCB (learn): y = r + beta b(x_t, a_t) + gamma V'. LCB (learn_offline): y = r + gamma (V' - beta b(x', a'))."""
     beta = 2.5
-    model, callback = _attached_model(small_kwargs, bonus_coef=beta, ent_coef=0.1)
-    assert model.reward_bonus is not None and model.bonus_coef_value == beta
+    model, callback = _attached_model(small_kwargs, bonus_coef=beta, ent_coef=0.1, pessimistic=lcb)
+    assert model.reward_bonus is not None and model.bonus_coef_value == (-beta if lcb else beta)
+    assert (model.value_penalty is not None) == lcb
     policy = model.policy
     th.manual_seed(3)
     np.random.seed(3)
@@ -109,8 +112,15 @@ def test_td_target_contains_r_plus_beta_b(small_kwargs):
         next_actions, next_log_prob = model.actor.action_log_prob(policy.actor_input(next_history))
         next_q = policy.q_values(next_history, next_actions, target_encoder=True, target_critic=True).min(dim=1).values
         next_v = next_q.numpy() - 0.1 * next_log_prob.numpy()
-    hand_target = (data.rewards.numpy()[:, 0] + beta * expected_bonus
-                   + (1 - data.dones.numpy()[:, 0]) * model.gamma * next_v)
+        phi_next = policy.phi(policy.embed_history(next_history, next_actions, target=True)).double().numpy()
+    not_done = 1 - data.dones.numpy()[:, 0]
+    if lcb:  # the pessimistic Q^ = Q - beta b at the next action
+        next_bonus = numpy_bonus(stored_phi, model.bonus_ridge, phi_next)
+        hand_target = data.rewards.numpy()[:, 0] + not_done * model.gamma * (next_v - beta * next_bonus)
+        without_bonus = hand_target + not_done * model.gamma * beta * next_bonus
+    else:  # the optimistic reward r + beta b
+        hand_target = data.rewards.numpy()[:, 0] + beta * expected_bonus + not_done * model.gamma * next_v
+        without_bonus = hand_target - beta * expected_bonus
 
     # train() on the very same batch: its critic loss against our hand target must be the one it logs
     model.replay_buffer.sample = lambda *args, **kwargs: data  # type: ignore[method-assign]
@@ -130,7 +140,7 @@ def test_td_target_contains_r_plus_beta_b(small_kwargs):
     logged = model.logger.name_to_value["train/critic_loss"]
     hand_loss = 0.5 * ((current_q - hand_target[:, None]) ** 2).mean(0).sum()
     assert logged == pytest.approx(hand_loss, rel=1e-4)
-    no_bonus_loss = 0.5 * ((current_q - (hand_target - beta * expected_bonus)[:, None]) ** 2).mean(0).sum()
+    no_bonus_loss = 0.5 * ((current_q - without_bonus[:, None]) ** 2).mean(0).sum()
     assert abs(no_bonus_loss - logged) > 1e-3 * abs(logged)  # the bonus makes a visible difference
     assert model.logger.name_to_value["train/bonus_mean"] == pytest.approx(expected_bonus.mean(), rel=1e-4)
     assert model.logger.name_to_value["train/bonus_max"] == pytest.approx(expected_bonus.max(), rel=1e-4)

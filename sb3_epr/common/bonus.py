@@ -5,7 +5,10 @@ The elliptical confidence bonus of eq. 19 and the callback that keeps it fresh.
     b(x, a) = \\sqrt{\\phi(x, a)^\\top \\Sigma^{-1} \\phi(x, a)}, \\qquad
     \\Sigma = \\lambda_b I + \\sum_i \\phi(x_i, a_i) \\phi(x_i, a_i)^\\top
 
-Online, ``r + beta * b`` is the optimistic reward (UCB); offline, ``r - beta * b`` the pessimistic one (LCB).
+Online, ``r + beta * b(x_t, a_t)`` is the optimistic reward of the TD target (UCB). Offline, the pessimistic
+reward ``r - beta * b`` is planned with in PEVI's form (Jin et al., 2021): the critic fits the TD target of
+Q^ = Q - beta * b, and Q^ is what the target reads at the next action and the actor maximises (LCB), so the
+penalty reaches every action and not only the dataset's.
 
 Nothing here imports ``sb3_epr.epr``: the callback reads the model duck-typed (``replay_buffer``, ``policy``,
 ``reward_bonus``, ``bonus_coef_value`` and the ``bonus_*`` settings).
@@ -113,18 +116,21 @@ class EllipticalBonus:
         self.factor = factor.to(self.solve_dtype)
         self.n_factorizations += 1
 
-    def __call__(self, phi: th.Tensor) -> th.Tensor:
+    def __call__(self, phi: th.Tensor, differentiable: bool = False) -> th.Tensor:
         """
         b = sqrt(phi^T Sigma^{-1} phi) of each row, with the cached factor (one triangular solve for the batch).
 
         :param phi: ``(B, n)``
+        :param differentiable: keep phi's graph, so that b can be back-propagated to whatever made phi (the LCB's
+            actor loss); Sigma and its factor are constants either way
         :return: b, ``(B,)``, in phi's dtype and device
         """
         if self.factor is None:
             self.refresh()
         assert self.factor is not None
-        rhs = phi.detach().to(device=self.device, dtype=self.solve_dtype).T  # (n, B)
+        rhs = (phi if differentiable else phi.detach()).to(device=self.device, dtype=self.solve_dtype).T  # (n, B)
         z = th.linalg.solve_triangular(self.factor, rhs, upper=False)
+        # b > 0 always (Sigma is finite, phi > 0), so the square root's gradient is finite
         return z.pow(2).sum(dim=0).sqrt().to(device=phi.device, dtype=phi.dtype)
 
     def state_dict(self) -> dict[str, Any]:
@@ -193,7 +199,8 @@ class OptimismBonusCallback(BaseCallback):
 
     :param bonus_coef: beta >= 0 (the magnitude; its sign comes from the mode: + in learn(), - in learn_offline())
     :param ridge: lambda_b > 0
-    :param refresh_interval: K, updates between two rebuilds / factorisations
+    :param refresh_interval: K, updates between two rebuilds / factorisations, reached after a geometric warm-up
+        (refreshes after 1, 2, 4, ... updates; see :meth:`current_interval`)
     :param sigma_mode: ``"rebuild"`` or ``"decay"`` (see above)
     :param decay: the decay of ``"decay"`` mode
     :param rebuild_samples: M, the most transitions read by a rebuild
@@ -265,11 +272,14 @@ class OptimismBonusCallback(BaseCallback):
             # Nothing to add: no Sigma is built
             self.bonus = None
             model.reward_bonus = None
+            model.value_penalty = None
             model.bonus_coef_value = 0.0
             return
         self.bonus = EllipticalBonus(model.n_random_features, self.ridge, self.solve_dtype, model.device)
         self._last_refresh = None
         model.reward_bonus = self._reward_bonus
+        # LCB: Q^ = Q - beta b at every action the target and the actor read (see EPR.train)
+        model.value_penalty = self._value_penalty if pessimistic else None
         self._update_beta()
 
     def _update_beta(self) -> None:
@@ -328,6 +338,16 @@ class OptimismBonusCallback(BaseCallback):
             self.bonus.refresh()
         self._last_refresh = int(self.model._n_updates)
 
+    def current_interval(self) -> int:
+        """
+        Updates until the next refresh: min(K, u), u being the update count at the last refresh (at least 1).
+
+        f moves fastest at the start of training, so Sigma is refreshed after 1, 2, 4, 8, ... updates until the
+        interval reaches K (about log2(K) extra rebuilds, the first ones on a small buffer); a run resumed from a
+        trained model (u >= K) uses K at once.
+        """
+        return max(1, min(self.refresh_interval, int(self._last_refresh or 0)))
+
     def _reward_bonus(self, phi: th.Tensor) -> th.Tensor:
         """The hook EPR.train() calls with phi(x_t, a_t) of the replayed batch (target f)."""
         assert self.bonus is not None
@@ -337,6 +357,13 @@ class OptimismBonusCallback(BaseCallback):
             # Sigma accumulates the replayed batches; the factor is refreshed every K updates (in _on_step)
             self.bonus.add(phi, decay=self.decay)
         return self.bonus(phi)
+
+    def _value_penalty(self, phi: th.Tensor) -> th.Tensor:
+        """The hook EPR.train() calls under the LCB with phi at the target's and the actor's actions (differentiable)."""
+        assert self.bonus is not None
+        if self._last_refresh is None:
+            self.refresh()
+        return self.bonus(phi, differentiable=True)
 
     def bonus_of(self, phi: th.Tensor) -> th.Tensor:
         """b(phi) with the current factor (no accumulation), e.g. for evaluation or an offline OOD penalty."""
@@ -350,13 +377,14 @@ class OptimismBonusCallback(BaseCallback):
         if self.bonus is None:
             return True
         self._update_beta()
-        if self._last_refresh is not None and self.model._n_updates - self._last_refresh >= self.refresh_interval:
+        if self._last_refresh is not None and self.model._n_updates - self._last_refresh >= self.current_interval():
             self.refresh()
         return True
 
     def _on_training_end(self) -> None:
         # Leave the model as it was: no bonus outside of a run with this callback
         self.model.reward_bonus = None  # type: ignore[attr-defined]
+        self.model.value_penalty = None  # type: ignore[attr-defined]
         self.model.bonus_coef_value = 0.0  # type: ignore[attr-defined]
 
 

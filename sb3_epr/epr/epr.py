@@ -10,8 +10,11 @@ One gradient step of :meth:`EPR.train` (Algorithm 1, steps 4-7), in the order th
    target copy of f with gradients stopped; TD target
    ``y = r + beta * b(x_t, a_t) + gamma (1 - done) (min_j Q'_j(phi'(x_{t+1}, a')) - alpha_ent log pi(a' | x_{t+1}))``
    with a' ~ pi(. | x_{t+1}), phi' from the target f and Q' the target heads; b is the elliptical bonus when a
-   bonus is attached (beta = 0 otherwise);
-4. actor: ``alpha_ent log pi(a | x_t) - min_j Q_j(x_t, a)``, a ~ pi(. | x_t) (Algorithm 1, step 7);
+   bonus is attached (beta = 0 otherwise). That is the UCB of ``learn()``. The LCB of ``learn_offline()`` plans
+   with the pessimistic Q^ = Q - beta b(x, a) at *every* action (PEVI's form of "r - beta b", Jin et al. 2021):
+   ``y = r + gamma (1 - done) (min_j Q'_j(phi') - beta b(x_{t+1}, a') - alpha_ent log pi(a' | x_{t+1}))``;
+4. actor: ``alpha_ent log pi(a | x_t) - min_j Q_j(x_t, a)``, a ~ pi(. | x_t) (Algorithm 1, step 7); under the LCB
+   ``- min_j Q_j(x_t, a) + beta b(x_t, a)``, so the actor is pushed away from actions the data do not cover;
 5. Polyak updates of the critic heads (``tau``) and of f (``model_tau``).
 """
 
@@ -152,6 +155,7 @@ class EPR(OffPolicyAlgorithm):
         non-zero, an :class:`~sb3_epr.common.bonus.OptimismBonusCallback` is attached automatically
     :param bonus_ridge: lambda_b > 0 of Sigma = lambda_b I + sum_i phi_i phi_i^T
     :param bonus_refresh_interval: K, gradient updates between two refreshes of Sigma and its Cholesky factor
+        (after a warm-up of refreshes at 1, 2, 4, ... updates, while f moves fastest)
     :param bonus_sigma_mode: how Sigma follows the drifting phi: ``"rebuild"`` (default: from scratch every K updates
         with the current target f over the buffer, eq. 19 as written and count-based) or ``"decay"`` (decayed
         accumulation of the replayed batches); see :class:`~sb3_epr.common.bonus.OptimismBonusCallback`
@@ -285,6 +289,8 @@ class EPR(OffPolicyAlgorithm):
         self._rollout_window: HistoryWindow | None = None
         # Reward bonus b(x, a) and its coefficient beta, set by OptimismBonusCallback (None: no bonus)
         self.reward_bonus: Callable[[th.Tensor], th.Tensor] | None = None
+        # Under the LCB (offline), the differentiable b(x, a) subtracted from Q at the target's and the actor's actions
+        self.value_penalty: Callable[[th.Tensor], th.Tensor] | None = None
         self.bonus_coef_value = 0.0
         self.bonus_coef = float(bonus_coef)
         self.bonus_ridge = float(bonus_ridge)
@@ -528,6 +534,7 @@ class EPR(OffPolicyAlgorithm):
 
             # 3. Critic on phi, TD target from the target f and the target heads
             use_bonus = self.reward_bonus is not None and self.bonus_coef_value != 0.0
+            lcb = use_bonus and self.value_penalty is not None
             with th.no_grad():
                 # phi(x_t, a_t) from the target f: read by the bonus and, when detached, by the critic
                 phi_target = (
@@ -536,14 +543,19 @@ class EPR(OffPolicyAlgorithm):
                     else None
                 )
                 next_actions, next_log_prob = self.actor.action_log_prob(policy.actor_input(next_history))
-                next_q = policy.q_values(next_history, next_actions, target_encoder=True, target_critic=True)
-                next_q = next_q.min(dim=1, keepdim=True).values - ent_coef * next_log_prob.reshape(-1, 1)
+                phi_next = policy.phi(policy.embed_history(next_history, next_actions, target=True))
+                next_q = self.critic_target(phi_next).min(dim=1, keepdim=True).values
                 rewards = data.rewards
                 if use_bonus:
                     assert self.reward_bonus is not None and phi_target is not None
-                    bonus = self.reward_bonus(phi_target)
+                    bonus = self.reward_bonus(phi_target)  # b(x_t, a_t); in "decay" mode it also feeds Sigma
                     bonus_logs.append(bonus.detach())
-                    rewards = rewards + self.bonus_coef_value * bonus.reshape(-1, 1)
+                    if lcb:  # LCB: Q^ = Q - beta b at the next action
+                        assert self.value_penalty is not None
+                        next_q = next_q + self.bonus_coef_value * self.value_penalty(phi_next).reshape(-1, 1)
+                    else:  # UCB: r + beta b
+                        rewards = rewards + self.bonus_coef_value * bonus.reshape(-1, 1)
+                next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
                 target_q = rewards + (1 - data.dones) * self.gamma * next_q
 
             phi = policy.phi(f_normalized) if self.critic_trains_encoder else phi_target
@@ -562,7 +574,12 @@ class EPR(OffPolicyAlgorithm):
             # 4. Actor (Algorithm 1, step 7): soft actor-critic on the learned Q
             with _frozen(*model_modules, self.critic):
                 q_pi = policy.q_values(history.detach(), actions_pi, target_encoder=not self.critic_trains_encoder)
-                actor_loss = (ent_coef * log_prob - q_pi.min(dim=1, keepdim=True).values).mean()
+                q_pi = q_pi.min(dim=1, keepdim=True).values
+                if lcb:  # the actor maximises Q^ = Q - beta b(x_t, a), b differentiable in a
+                    assert self.value_penalty is not None
+                    phi_pi = policy.phi(policy.embed_history(history.detach(), actions_pi, target=True))
+                    q_pi = q_pi + self.bonus_coef_value * self.value_penalty(phi_pi).reshape(-1, 1)
+                actor_loss = (ent_coef * log_prob - q_pi).mean()
             logs["actor"].append(actor_loss.detach())
             self.actor.optimizer.zero_grad()
             actor_loss.backward()
@@ -609,7 +626,7 @@ class EPR(OffPolicyAlgorithm):
         tb_log_name: str = "EPR_offline",
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
-        ood_penalty: bool = True,
+        ood_penalty: bool = False,
     ) -> SelfEPR:
         """
         Train on a fixed dataset with the bonus subtracted (LCB, paper §3.1); the env is never stepped (only an
@@ -625,8 +642,9 @@ class EPR(OffPolicyAlgorithm):
         :param tb_log_name: the name of the run for TensorBoard logging
         :param reset_num_timesteps: whether or not to reset the current timestep number (used in logging)
         :param progress_bar: Display a progress bar using tqdm and rich.
-        :param ood_penalty: with ``bonus_coef > 0``, also regress Q on the policy's and uniform actions toward
-            ``Q' - beta * b`` (the LCB off the data); without it only the dataset actions' rewards are penalised
+        :param ood_penalty: with ``bonus_coef > 0``, also regress the critic heads on the policy's and uniform
+            actions toward ``Q' - beta * b`` (PBRL's out-of-distribution target), on top of the LCB that train()
+            applies as Q^ = Q - beta b at every action it reads (see :meth:`train`); off by default
         :return: the trained model
         """
         from sb3_epr.epr.offline import learn_offline
@@ -655,7 +673,8 @@ class EPR(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ saving
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "actor", "critic", "critic_target", "_rollout_window", "reward_bonus"]
+        return [*super()._excluded_save_params(), "actor", "critic", "critic_target", "_rollout_window", "reward_bonus",
+                "value_penalty"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "policy.critic_optimizer", "policy.model_optimizer"]

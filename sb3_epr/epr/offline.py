@@ -331,8 +331,8 @@ def ood_penalty_step(model: "EPR", bonus: Any, beta: float) -> th.Tensor:
     The LCB where the critic is queried off the data: Q(x_t, a) -> min_j Q'_j(x_t, a) - beta b(x_t, a) for a ~ pi(x_t)
     and a ~ U(-1, 1) (as PBRL's out-of-distribution target), updating the critic heads only.
 
-    The reward-level LCB ``r - beta b(x_t, a_t)`` of train() only touches the dataset's own actions; this term
-    carries the same bonus to the actions the actor would pick, so that Q falls where the data say nothing.
+    An optional extra (``learn_offline(..., ood_penalty=True)``): train() already plans with Q^ = Q - beta b at the
+    target's and the actor's actions; this term also pulls the critic heads themselves down off the data.
     """
     policy = model.policy
     data = model.replay_buffer.sample(model.batch_size, env=model._vec_normalize_env)
@@ -362,7 +362,7 @@ def learn_offline(
     tb_log_name: str = "EPR_offline",
     reset_num_timesteps: bool = True,
     progress_bar: bool = False,
-    ood_penalty: bool = True,
+    ood_penalty: bool = False,
 ) -> "EPR":
     """See :meth:`sb3_epr.EPR.learn_offline`."""
     if isinstance(gradient_steps, bool) or int(gradient_steps) < 1:
