@@ -1,8 +1,10 @@
 """
 Cost of the elliptical bonus per EPR update, at n = 256 and n = 1024 (default sizes otherwise, Pendulum-v1, 1 thread).
 
-For each n it times train() without the bonus and with it (the callback attached, Sigma built), interleaved
-``--repeats`` times, and times one rebuild of Sigma (buffer pass + Cholesky), amortised over K updates.
+For each n it times train() without the bonus and with it (the callback attached, Sigma built) in ``--rounds``
+paired blocks of ``--updates`` updates, in CPU time of this process (one torch thread, so the other processes of a
+shared machine do not count), and takes the median of the per-round ratios; one rebuild of Sigma (buffer pass +
+Cholesky) is timed apart and amortised over K updates.
 Prints a table and writes ``benchmarks/results/bonus_cost.json``.
 
     .venv/bin/python benchmarks/bonus_cost.py
@@ -23,50 +25,58 @@ RESULTS = pathlib.Path(__file__).parent / "results"
 
 
 def timed_train(model: EPR, updates: int) -> float:
-    start = time.perf_counter()
+    """CPU seconds of this process per update (1 torch thread: other processes on the machine do not count)."""
+    start = time.process_time()
     model.train(updates, model.batch_size)
-    return (time.perf_counter() - start) / updates
+    return (time.process_time() - start) / updates
 
 
-def measure(n: int, updates: int, repeats: int, refresh_interval: int) -> dict:
+def measure(n: int, updates: int, rounds: int, refresh_interval: int) -> dict:
     model = EPR("MlpPolicy", "Pendulum-v1", n_random_features=n, learning_starts=1000, seed=0,
                 bonus_refresh_interval=refresh_interval)
     model.learn(1001)  # fills the buffer with 1001 transitions
     callback = OptimismBonusCallback(bonus_coef=1.0)
     callback.init_callback(model)
-    start = time.perf_counter()
-    callback.refresh()
-    rebuild = time.perf_counter() - start
+    rebuilds = []
+    for _ in range(3):
+        start = time.process_time()
+        callback.refresh()
+        rebuilds.append(time.process_time() - start)
+    rebuild = float(np.median(rebuilds))
     hook = model.reward_bonus
-    plain, bonus = [], []
-    for _ in range(repeats):
-        model.reward_bonus, model.bonus_coef_value = None, 0.0
-        plain.append(timed_train(model, updates))
-        model.reward_bonus, model.bonus_coef_value = hook, 1.0
-        bonus.append(timed_train(model, updates))
-    t_plain, t_bonus = float(np.median(plain)), float(np.median(bonus))
+    settings = {"plain": (None, 0.0), "bonus": (hook, 1.0)}
+    times: dict[str, list[float]] = {"plain": [], "bonus": []}
+    timed_train(model, updates)  # warm-up
+    for round_index in range(rounds):
+        # paired blocks, the order alternating from round to round so that drifts cancel
+        order = ("plain", "bonus") if round_index % 2 == 0 else ("bonus", "plain")
+        for name in order:
+            model.reward_bonus, model.bonus_coef_value = settings[name]
+            times[name].append(timed_train(model, updates))
+    ratios = np.array(times["bonus"]) / np.array(times["plain"])
+    t_plain, t_bonus = float(np.median(times["plain"])), float(np.median(times["bonus"]))
     # the hook alone, on a batch of phi
     phi = th.rand(model.batch_size, n)
-    start = time.perf_counter()
+    start = time.process_time()
     for _ in range(50):
         callback.bonus(phi)
-    solve = (time.perf_counter() - start) / 50
+    solve = (time.process_time() - start) / 50
     amortised = rebuild / refresh_interval
     return dict(n=n, update_s=t_plain, update_with_bonus_s=t_bonus, solve_s=solve, rebuild_s=rebuild,
-                refresh_interval=refresh_interval,
-                overhead_measured=(t_bonus - t_plain + amortised) / t_plain,
+                refresh_interval=refresh_interval, ratio_per_round=ratios.tolist(),
+                overhead_measured=float(np.median(ratios)) - 1 + amortised / t_plain,
                 overhead_solve=(solve + amortised) / t_plain)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--sizes", type=int, nargs="+", default=[256, 1024])
-    parser.add_argument("--updates", type=int, default=25)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--updates", type=int, default=10, help="updates per timed block")
+    parser.add_argument("--rounds", type=int, default=20, help="paired (plain, bonus) blocks per size")
     parser.add_argument("--refresh-interval", type=int, default=1000)
     args = parser.parse_args()
     th.set_num_threads(1)
-    rows = [measure(n, args.updates, args.repeats, args.refresh_interval) for n in args.sizes]
+    rows = [measure(n, args.updates, args.rounds, args.refresh_interval) for n in args.sizes]
     print(f"{'n':>6}{'update ms':>11}{'+bonus ms':>11}{'solve ms':>10}{'rebuild ms':>12}"
           f"{'overhead (train)':>18}{'overhead (solve)':>18}")
     for r in rows:
