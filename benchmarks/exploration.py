@@ -13,6 +13,7 @@ import pathlib
 import time
 
 import gymnasium as gym
+import numpy as np
 import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 
@@ -24,7 +25,8 @@ RESULTS = pathlib.Path(__file__).parent / "results"
 CONFIG = dict(
     learning_starts=1000,
     batch_size=128,
-    train_freq=2,
+    ent_coef=0.1,  # fixed, as rl-zoo's SAC for this env: the auto-tuned one starts at 1 and drowns the bonus
+    train_freq=4,
     gradient_steps=1,
     embedding_dim=32,
     n_random_features=128,
@@ -32,9 +34,19 @@ CONFIG = dict(
 )
 
 
+def make_env(env_id: str) -> gym.Env:
+    """The env with its Box observations rescaled to [-1, 1] from the space's bounds (MountainCar's velocity spans
+    only +-0.07, which an unnormalised MLP barely sees)."""
+    env = gym.make(env_id)
+    space = env.observation_space
+    if isinstance(space, gym.spaces.Box) and np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high)):
+        env = gym.wrappers.RescaleObservation(env, -np.ones_like(space.low), np.ones_like(space.high))
+    return env
+
+
 def run(env_id: str, seed: int, bonus_coef: float, steps: int, eval_every: int, eval_episodes: int) -> dict:
-    model = EPR("MlpPolicy", env_id, seed=seed, bonus_coef=bonus_coef, **CONFIG)
-    eval_env = gym.make(env_id)
+    model = EPR("MlpPolicy", make_env(env_id), seed=seed, bonus_coef=bonus_coef, **CONFIG)
+    eval_env = make_env(env_id)
     eval_env.reset(seed=1000 + seed)
     curve, start = [], time.perf_counter()
     for done in range(eval_every, steps + 1, eval_every):
@@ -58,13 +70,16 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=3)
     parser.add_argument("--goal", type=float, default=90.0)
     parser.add_argument("--out", default=str(RESULTS / "exploration"))
+    parser.add_argument("--only-beta", type=float, default=None, help="run one setting only (e.g. to split the grid)")
+    parser.add_argument("--train-freq", type=int, default=CONFIG["train_freq"])
     args = parser.parse_args()
+    CONFIG["train_freq"] = args.train_freq
     th.set_num_threads(1)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     runs = []
     for seed in args.seeds:
-        for beta in (args.bonus_coef, 0.0):
+        for beta in (args.bonus_coef, 0.0) if args.only_beta is None else (args.only_beta,):
             runs.append(run(args.env, seed, beta, args.steps, args.eval_every, args.eval_episodes))
             summary = dict(config={**CONFIG, "env": args.env, "steps": args.steps, "goal": args.goal}, runs=runs)
             out.with_suffix(".json").write_text(json.dumps(summary, indent=1))

@@ -1,0 +1,133 @@
+"""
+Offline benchmark: EPR with the LCB (bonus subtracted) against EPR without pessimism and against the behaviour policy.
+
+1. A behaviour policy: SB3's SAC trained for ``--behaviour-steps`` on Pendulum-v1 (partly trained).
+2. A Minari dataset built locally from ``--episodes`` episodes of that policy, acting stochastically; the behaviour
+   return is the mean return of those very episodes.
+3. EPR trained offline on it (``learn_offline``) for ``--gradient-steps`` updates, once per beta in ``--betas``
+   (beta = 0: no pessimism) and per seed; the final policy is evaluated deterministically over
+   ``--eval-episodes`` episodes (the env is only stepped for that, never for training).
+
+Prints a table, writes ``benchmarks/results/offline.json`` (after every run) and ``offline.png``.
+
+    .venv/bin/python benchmarks/offline.py
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import tempfile
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_epr import EPR
+
+RESULTS = pathlib.Path(__file__).parent / "results"
+ENV_ID = "Pendulum-v1"
+
+
+def behaviour_dataset(steps: int, episodes: int, seed: int, dataset_id: str) -> tuple[object, list[float]]:
+    """Train the behaviour SAC, then record its stochastic episodes with Minari's DataCollector."""
+    import minari
+
+    behaviour = SAC("MlpPolicy", ENV_ID, seed=seed, learning_starts=500)
+    behaviour.learn(steps)
+    env = minari.DataCollector(gym.make(ENV_ID))
+    returns = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=10_000 + episode)
+        done, total = False, 0.0
+        while not done:
+            action, _ = behaviour.predict(obs, deterministic=False)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    dataset = env.create_dataset(dataset_id=dataset_id, algorithm_name=f"SB3 SAC after {steps} steps",
+                                 author="sb3_epr benchmarks")
+    env.close()
+    return dataset, returns
+
+
+def offline_run(dataset: object, beta: float, seed: int, args: argparse.Namespace) -> dict:
+    model = EPR("MlpPolicy", ENV_ID, seed=seed, bonus_coef=beta, bonus_ridge=args.ridge,
+                bonus_refresh_interval=args.refresh_interval)
+    eval_env = gym.make(ENV_ID)
+    eval_env.reset(seed=2000 + seed)
+    curve, start = [], time.perf_counter()
+    for done in range(args.eval_every, args.gradient_steps + 1, args.eval_every):
+        model.learn_offline(dataset, gradient_steps=args.eval_every, reset_num_timesteps=False, log_interval=0)
+        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
+        curve.append(dict(gradient_steps=done, eval_return=float(mean), eval_std=float(std)))
+        print(f"  beta={beta:g} seed={seed} updates={done} eval={mean:.1f}", flush=True)
+    return dict(beta=beta, seed=seed, curve=curve, final_eval=curve[-1]["eval_return"],
+                seconds=time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--behaviour-steps", type=int, default=4000)
+    parser.add_argument("--episodes", type=int, default=50, help="episodes of 200 steps in the dataset")
+    parser.add_argument("--betas", type=float, nargs="+", default=[0.0, 1.0, 5.0])
+    parser.add_argument("--ridge", type=float, default=0.01, help="lambda_b of Sigma")
+    parser.add_argument("--refresh-interval", type=int, default=500, help="K of the Sigma rebuild")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--gradient-steps", type=int, default=10_000)
+    parser.add_argument("--eval-every", type=int, default=2_500)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--out", default=str(RESULTS / "offline"))
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("MINARI_DATASETS_PATH", tempfile.mkdtemp(prefix="sb3_epr_minari_"))
+
+    start = time.perf_counter()
+    dataset, behaviour_returns = behaviour_dataset(args.behaviour_steps, args.episodes, 0, "pendulum/sac-partial-v0")
+    behaviour = dict(mean=float(np.mean(behaviour_returns)), std=float(np.std(behaviour_returns)),
+                     episodes=len(behaviour_returns), seconds=time.perf_counter() - start)
+    print(f"behaviour policy: {behaviour['mean']:.1f} +- {behaviour['std']:.1f} over {len(behaviour_returns)} episodes")
+    runs: list[dict] = []
+    for seed in args.seeds:
+        for beta in args.betas:
+            runs.append(offline_run(dataset, beta, seed, args))
+            out.with_suffix(".json").write_text(json.dumps(dict(args=vars(args), behaviour=behaviour, runs=runs), indent=1))
+
+    print(f"\n{'policy':<28}{'final eval (mean +- std over seeds)':>38}{'per seed':>30}")
+    print(f"{'behaviour (SAC, stochastic)':<28}{behaviour['mean']:>29.1f} +- {behaviour['std']:<6.1f}")
+    for beta in args.betas:
+        finals = [r["final_eval"] for r in runs if r["beta"] == beta]
+        name = "EPR, no pessimism" if beta == 0 else f"EPR-LCB, beta={beta:g}"
+        per_seed = " ".join(f"{x:.0f}" for x in finals)
+        print(f"{name:<28}{np.mean(finals):>29.1f} +- {np.std(finals):<6.1f}{per_seed:>30}")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for index, beta in enumerate(args.betas):
+        curves = [r["curve"] for r in runs if r["beta"] == beta]
+        xs = [p["gradient_steps"] for p in curves[0]]
+        ys = np.array([[p["eval_return"] for p in c] for c in curves])
+        label = "no pessimism" if beta == 0 else f"LCB beta={beta:g}"
+        ax.plot(xs, ys.mean(0), color=f"C{index}", label=label)
+        ax.fill_between(xs, ys.min(0), ys.max(0), color=f"C{index}", alpha=0.2)
+    ax.axhline(behaviour["mean"], ls="--", color="gray", label="behaviour policy")
+    ax.set_xlabel("gradient steps (offline)")
+    ax.set_ylabel("eval return (deterministic)")
+    ax.set_title(f"Offline EPR on {ENV_ID}, {len(args.seeds)} seeds (min-max band)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"), dpi=100)
+
+
+if __name__ == "__main__":
+    main()
