@@ -160,13 +160,17 @@ def protocol(spec: dict[str, Any]) -> dict[str, Any]:
     return {key: spec.get(key) for key in keys}
 
 
-def run_grid(specs: list[dict[str, Any]], out: pathlib.Path, args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+def run_grid(
+    specs: list[dict[str, Any]], out: pathlib.Path, args: argparse.Namespace, timings: dict[str, float] | None = None
+) -> dict[str, dict[str, Any]]:
     """
     Run the missing runs of ``specs`` on Ray and return every run's result (stored and new).
 
     :param specs: the runs of the grid
     :param out: the results folder (``out/runs/*.json``)
     :param args: the command-line arguments (Ray address, CPUs, GPUs per run)
+    :param timings: if given, receives ``ray_init_s``, ``runs_s`` (first submission to last result) and
+        ``ray_shutdown_s``
     :return: run key -> result
     """
     runs_dir = out / "runs"
@@ -203,8 +207,12 @@ def run_grid(specs: list[dict[str, Any]], out: pathlib.Path, args: argparse.Name
             }
     else:
         init_kwargs.update(num_cpus=args.num_cpus, num_gpus=args.num_gpus)
+    timings = {} if timings is None else timings
+    start = time.perf_counter()
     ray.init(**init_kwargs)
+    timings["ray_init_s"] = time.perf_counter() - start
     try:
+        start = time.perf_counter()
         task = ray.remote(run_one).options(num_cpus=1, num_gpus=args.gpus_per_run, max_retries=0)
         pending = {task.remote(spec): spec for spec in todo}
         while pending:
@@ -219,8 +227,11 @@ def run_grid(specs: list[dict[str, Any]], out: pathlib.Path, args: argparse.Name
             (runs_dir / f"{key}.json").write_text(json.dumps(result, indent=1))
             results[key] = result
             print(f"done {key}: final {result['mean_returns'][-1]:.1f} in {result['wall_s']:.0f} s", flush=True)
+        timings["runs_s"] = time.perf_counter() - start
     finally:
+        start = time.perf_counter()
         ray.shutdown()
+        timings["ray_shutdown_s"] = time.perf_counter() - start
     return results
 
 
@@ -229,11 +240,56 @@ def final_score(result: dict[str, Any], final_evals: int) -> float:
     return float(np.mean(result["mean_returns"][-final_evals:]))
 
 
+# The statistics evaluated inside rliable's bootstrap. rliable's own ``metrics.aggregate_iqm`` and
+# ``metrics.probability_of_improvement`` call scipy once per replication, task and time step (~0.3 ms of argument
+# checking each): with 2000 replications that made the summary of a 6-algorithm grid take over a minute. These are
+# the same statistics in plain numpy (vectorised over time steps and tasks); the bootstrap itself
+# (``rly.get_interval_estimates``, arch's stratified bootstrap, percentile CIs) is rliable's, unchanged, and
+# tests/test_compare.py checks them against rliable's functions.
+
+
+def iqm(scores: np.ndarray, axis: int | None = None) -> np.ndarray:
+    """
+    Interquartile mean, exactly ``scipy.stats.trim_mean(scores, 0.25, axis)`` (rliable's ``aggregate_iqm`` is
+    ``axis=None``: over all runs and tasks).
+
+    :param scores: any array
+    :param axis: the axis to reduce (``None``: all of them)
+    """
+    if axis is None:
+        scores, axis = np.reshape(scores, -1), 0
+    values = np.sort(scores, axis=axis)
+    n = values.shape[axis]
+    cut = int(0.25 * n)
+    return np.mean(np.take(values, np.arange(cut, n - cut), axis=axis), axis=axis)
+
+
+def improvement_probability(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """
+    rliable's ``metrics.probability_of_improvement``: P(X > Y) + P(X = Y) / 2 on each task (the Mann-Whitney U
+    statistic over n_x n_y), averaged over tasks.
+
+    :param scores_x: (runs of X, tasks)
+    :param scores_y: (runs of Y, tasks)
+    """
+    x, y = scores_x[:, None, :], scores_y[None, :, :]
+    return float(np.mean((x > y).mean(axis=(0, 1)) + 0.5 * (x == y).mean(axis=(0, 1))))
+
+
+def interval_estimates(score_dict: dict[str, Any], func: Any, reps: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``rly.get_interval_estimates`` (95% stratified bootstrap, percentile) with a fixed seed, so that a rerun on
+    the same stored runs writes the same table."""
+    import warnings
+
+    from rliable import library as rly
+
+    with warnings.catch_warnings():  # arch deprecates the RandomState that rliable hands it
+        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+        return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=np.random.RandomState(0))  # type: ignore[return-value]
+
+
 def probability_of_improvement(scores: dict[str, dict[str, np.ndarray]], envs: list[str], reps: int) -> dict[str, Any]:
     """P(EPR > peer) with 95% stratified bootstrap CIs, for each peer, on the envs they share (raw scores)."""
-    from rliable import library as rly
-    from rliable import metrics
-
     if "epr" not in scores:
         return {}
     pairs = {}
@@ -245,7 +301,7 @@ def probability_of_improvement(scores: dict[str, dict[str, np.ndarray]], envs: l
         pairs[pair] = (np.stack([scores["epr"][e] for e in shared], 1), np.stack([cells[e] for e in shared], 1))
     if not pairs:
         return {}
-    point, interval = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps)
+    point, interval = interval_estimates(pairs, improvement_probability, reps)
     return {pair: {"value": float(point[pair]), "ci": [float(v) for v in interval[pair][:, 0]]} for pair in pairs}
 
 
@@ -258,9 +314,6 @@ def summarize(
 
     :return: a JSON-able dict (``per_env``, ``aggregate``, ``probability_of_improvement``, ``scores``)
     """
-    from rliable import library as rly
-    from rliable import metrics
-
     # scores[algo][env]: one score per seed (only complete (algo, env) cells, same seeds)
     scores: dict[str, dict[str, np.ndarray]] = {}
     for algo in algos:
@@ -269,15 +322,15 @@ def summarize(
             if all(r is not None for r in cell):
                 scores.setdefault(algo, {})[env_id] = np.array([final_score(r, final_evals) for r in cell])  # type: ignore[arg-type]
 
-    def iqm(x: np.ndarray) -> np.ndarray:
-        return np.array([metrics.aggregate_iqm(x)])
+    def iqm_of_runs(x: np.ndarray) -> np.ndarray:
+        return np.array([iqm(x)])
 
     per_env: dict[str, dict[str, Any]] = {}
     for env_id in envs:
         cells = {ALGOS[a].label: s[env_id][:, None] for a, s in scores.items() if env_id in s}
         if not cells:
             continue
-        point, interval = rly.get_interval_estimates(cells, iqm, reps=reps)
+        point, interval = interval_estimates(cells, iqm_of_runs, reps)
         per_env[env_id] = {
             label: {"iqm": float(point[label][0]), "ci": [float(v) for v in interval[label][:, 0]], "n": len(cells[label])}
             for label in cells
@@ -296,18 +349,13 @@ def summarize(
         aggregate_matrices[ALGOS[algo].label] = np.stack(columns, axis=1)
 
     def aggregate(x: np.ndarray) -> np.ndarray:
-        return np.array(
-            [
-                metrics.aggregate_median(x),
-                metrics.aggregate_iqm(x),
-                metrics.aggregate_mean(x),
-                metrics.aggregate_optimality_gap(x),
-            ]
-        )
+        # rliable's aggregate_median, aggregate_iqm, aggregate_mean, aggregate_optimality_gap (gamma = 1)
+        task_means = np.mean(x, axis=0)
+        return np.array([np.median(task_means), iqm(x), np.mean(task_means), 1.0 - np.mean(np.minimum(x, 1.0))])
 
     aggregate_summary: dict[str, Any] = {}
     if aggregate_matrices:
-        point, interval = rly.get_interval_estimates(aggregate_matrices, aggregate, reps=reps)
+        point, interval = interval_estimates(aggregate_matrices, aggregate, reps)
         for label, matrix in aggregate_matrices.items():
             aggregate_summary[label] = {
                 name: {"value": float(point[label][i]), "ci": [float(v) for v in interval[label][:, i]]}
@@ -359,8 +407,7 @@ def plot(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from rliable import library as rly
-    from rliable import metrics, plot_utils
+    from rliable import plot_utils
 
     paths = []
     fig, axes = plt.subplots(1, len(envs), figsize=(5.5 * len(envs), 4), squeeze=False)
@@ -372,9 +419,8 @@ def plot(
             length = min(len(r["mean_returns"]) for r in cell)  # type: ignore[index]
             curves = np.array([r["mean_returns"][:length] for r in cell])[:, None, :]  # type: ignore[index]
             steps = np.array(cell[0]["timesteps"][:length])  # type: ignore[index]
-            point, interval = rly.get_interval_estimates(
-                {algo: curves}, lambda x: np.array([metrics.aggregate_iqm(x[..., t]) for t in range(x.shape[-1])]), reps=reps
-            )
+            # IQM over runs at every evaluation, all time steps in one call per replication
+            point, interval = interval_estimates({algo: curves}, lambda x: iqm(x.reshape(-1, x.shape[-1]), axis=0), reps)
             ax.plot(steps, point[algo], label=f"{ALGOS[algo].label} ({len(seeds)} seeds)")
             ax.fill_between(steps, interval[algo][0], interval[algo][1], alpha=0.2)
         ax.set_title(env_id)
@@ -467,11 +513,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         log_root=str(log_root.resolve()),
     )
     specs = [dict(algo=a, env=e, seed=s, **base) for a, e, s in grid(args.algos, args.envs, args.seeds)]
-    results = run_grid(specs, out, args)
+    timings: dict[str, float] = {}
+    results = run_grid(specs, out, args, timings)
     grid_wall = time.perf_counter() - start
     results = {k: v for k, v in results.items() if k in {run_key(s["algo"], s["env"], s["seed"]) for s in specs}}
 
+    summary_start = time.perf_counter()
     summary = summarize(results, args.algos, args.envs, args.seeds, args.final_evals, args.reps)
+    timings["summary_s"] = time.perf_counter() - summary_start
     labels = [ALGOS[a].label for a in args.algos]
     command = " ".join(argv if argv is not None else sys.argv[1:])
     header = (
@@ -481,13 +530,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     table = markdown(summary, args.envs, labels, header)
     (out / "compare.md").write_text(table)
+    plot_start = time.perf_counter()
     paths = plot(results, summary, args.algos, args.envs, args.seeds, out, args.reps)
+    timings["plots_s"] = time.perf_counter() - plot_start
     total_wall = time.perf_counter() - start
     report = {
         "config": {k: v for k, v in vars(args).items() if k not in ("out", "readme")},
         "summary": summary,
         "runs": results,
-        "wall_s": {"grid": grid_wall, "total": total_wall, "runs_sum": float(sum(r["wall_s"] for r in results.values()))},
+        "wall_s": {
+            "grid": grid_wall,
+            "total": total_wall,
+            "runs_sum": float(sum(r["wall_s"] for r in results.values())),
+            **timings,
+        },
     }
     (out / "compare.json").write_text(json.dumps(report, indent=1, default=str))
     if args.readme is not None:

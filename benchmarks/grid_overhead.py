@@ -29,15 +29,22 @@ import compare
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 
-def by_hand(specs: list[dict], log_root: pathlib.Path) -> float:
-    """Run each spec as its own ``python -m sb3_epr.zoo train`` process, sequentially; return the total wall time."""
+def by_hand(specs: list[dict], log_root: pathlib.Path) -> tuple[float, list[float]]:
+    """
+    Run each spec as its own ``python -m sb3_epr.zoo train`` process, sequentially.
+
+    :return: the total wall time and each process's wall time
+    """
     start = time.perf_counter()
+    each = []
     for spec in specs:
         log_folder = log_root / compare.run_key(spec["algo"], spec["env"], spec["seed"])
         command = [sys.executable, "-m", "sb3_epr.zoo", *compare.zoo_arguments(spec, str(log_folder))]
+        run_start = time.perf_counter()
         subprocess.run(command, check=True, stdout=subprocess.DEVNULL, cwd=compare.ROOT)
+        each.append(time.perf_counter() - run_start)
         compare.read_evaluations(str(log_folder), spec)  # the run wrote its learning curve
-    return time.perf_counter() - start
+    return time.perf_counter() - start, each
 
 
 def on_grid(args: argparse.Namespace, out: pathlib.Path) -> float:
@@ -99,21 +106,27 @@ def main() -> None:
         ):
             raise SystemExit(f"{grid_out} already holds some of these runs: the grid would not recompute them")
         if args.order == "hand-first":
-            hand = by_hand(specs, root / "hand")
+            hand, hand_each = by_hand(specs, root / "hand")
             grid = on_grid(args, grid_out)
         else:
             grid = on_grid(args, grid_out)
-            hand = by_hand(specs, root / "hand")
+            hand, hand_each = by_hand(specs, root / "hand")
         keys = {compare.run_key(s["algo"], s["env"], s["seed"]) for s in specs}
         runs_sum = sum(json.loads((grid_out / "runs" / f"{key}.json").read_text())["wall_s"] for key in keys)
+        # where the grid's time went, as compare.py measured it (Ray start-up, the runs, shutdown, summary, plots)
+        breakdown = json.loads((grid_out / "compare.json").read_text())["wall_s"]
     overhead = 100.0 * (grid - hand) / hand
     report = {
         "config": {k: v for k, v in vars(args).items() if k != "out"},
         "n_runs": len(specs),
         "by_hand_s": hand,
+        "by_hand_each_s": hand_each,
         "grid_s": grid,
         "grid_runs_sum_s": runs_sum,
+        "grid_breakdown_s": breakdown,
+        "grid_fixed_s": grid - breakdown.get("runs_s", 0.0),
         "overhead_percent": overhead,
+        "load_average_1_5_15_min_at_end": list(os.getloadavg()),
         "machine": f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} CPUs".strip(),
         "command": "python benchmarks/grid_overhead.py " + " ".join(sys.argv[1:]),
     }
@@ -121,6 +134,7 @@ def main() -> None:
     args.out.write_text(json.dumps(report, indent=1, default=str))
     print(f"{'runs':>5s} {'by hand s':>10s} {'grid s':>8s} {'runs inside grid s':>19s} {'overhead %':>11s}")
     print(f"{len(specs):5d} {hand:10.1f} {grid:8.1f} {runs_sum:19.1f} {overhead:11.1f}")
+    print("grid breakdown (s): " + ", ".join(f"{k} {v:.1f}" for k, v in breakdown.items()))
     print(f"wrote {args.out}")
 
 

@@ -61,6 +61,23 @@ def test_summary_iqm_and_probability_of_improvement():
     assert compare.final_score(fake_run("epr", "A-v0", 0, [1.0, 2.0, 4.0]), 2) == pytest.approx(3.0)
 
 
+def test_numpy_statistics_match_rliable():
+    """The statistics that the bootstrap evaluates are rliable's, only vectorised."""
+    from rliable import metrics
+
+    rng = np.random.default_rng(0)
+    for runs, tasks in ((1, 1), (2, 1), (3, 1), (4, 2), (5, 3), (7, 1), (10, 4)):
+        scores = rng.normal(size=(runs, tasks))
+        assert compare.iqm(scores) == pytest.approx(metrics.aggregate_iqm(scores))
+        x = rng.integers(0, 3, size=(runs, tasks)).astype(float)  # ties included
+        y = rng.integers(0, 3, size=(runs + 1, tasks)).astype(float)
+        assert compare.improvement_probability(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
+        assert compare.improvement_probability(x, x) == pytest.approx(0.5)
+    curves = rng.normal(size=(5, 1, 11))  # (runs, tasks, evaluations): the IQM at every evaluation in one call
+    expected = [metrics.aggregate_iqm(curves[..., t]) for t in range(11)]
+    np.testing.assert_allclose(compare.iqm(curves.reshape(-1, 11), axis=0), expected)
+
+
 def test_two_run_grid_on_local_ray(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text(f"# title\n\n{compare.README_START}\nold\n{compare.README_END}\n\nafter\n")
