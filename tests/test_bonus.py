@@ -112,7 +112,7 @@ def test_td_target_contains_r_plus_beta_b(small_kwargs, lcb):
         next_actions, next_log_prob = model.actor.action_log_prob(policy.actor_input(next_history))
         next_q = policy.q_values(next_history, next_actions, target_encoder=True, target_critic=True).min(dim=1).values
         next_v = next_q.numpy() - 0.1 * next_log_prob.numpy()
-        phi_next = policy.phi(policy.embed_history(next_history, next_actions)).double().numpy()  # Sigma's f
+        phi_next = policy.phi(policy.embed_history(next_history, next_actions, target=True)).double().numpy()
     not_done = 1 - data.dones.numpy()[:, 0]
     if lcb:  # the pessimistic Q^ = Q - beta b at the next action
         next_bonus = numpy_bonus(stored_phi, model.bonus_ridge, phi_next)

@@ -81,9 +81,9 @@ def _lcb_q_gap(model: EPR, data, bonus: OptimismBonusCallback | None) -> float:
         ood = -th.sign(data.actions) * th.ones_like(data.actions)
         q = {}
         for name, actions in (("data", data.actions), ("ood", ood)):
-            phi = policy.phi(policy.embed_history(history, actions))  # the phi the critic (and Sigma) reads
-            q[name] = model.critic(phi).min(dim=1).values
+            q[name] = policy.q_values(history, actions).min(dim=1).values
             if bonus is not None:
+                phi = policy.phi(policy.embed_history(history, actions, target=True))
                 q[name] = q[name] - bonus.beta * bonus.bonus_of(phi)
     return float((q["data"] - q["ood"]).mean())
 

@@ -182,15 +182,12 @@ class OptimismBonusCallback(BaseCallback):
 
     **How Sigma stays meaningful while phi drifts** (``sigma_mode``):
 
-    * ``"rebuild"`` (default): every K updates, Sigma is rebuilt from scratch with the *current* f on the
+    * ``"rebuild"`` (default): every K updates, Sigma is rebuilt from scratch with the *current* target f on the
       replay buffer: all stored transitions when there are at most M of them, otherwise M sampled ones weighted by
       N / M, so Sigma ~ lambda_b I + sum over all N stored (x_i, a_i). This is eq. 19 as written (a sum over the
       whole dataset D, with one consistent phi), it stays count-based (the bonus keeps shrinking like 1/sqrt(N) as
       data arrives) and it never mixes features from different f's. Its cost, M n^2 flops plus a Cholesky every K
       updates, is small per update. Offline, with a dataset of at most M transitions, it is exact.
-      "The current f" is the one the critic reads (the online f when the critic trains it, the default; the target
-      f when detached): Sigma is then the Gram matrix of the very features the critic is regressed on, and the
-      batch's own phi(x_t, a_t) serves the bonus at no extra forward pass.
     * ``"decay"``: Sigma <- decay * Sigma + sum over each replayed batch; the factor is refreshed every K updates.
       Old, stale features fade, but replayed transitions are counted again each time they are drawn, and the
       effective count saturates at B / (1 - decay), so the bonus stops shrinking with more data: no longer the
@@ -300,13 +297,11 @@ class OptimismBonusCallback(BaseCallback):
     def _phi_of_samples(self, samples: Any) -> th.Tensor:
         policy: Any = self.model.policy
         history = policy.history_features(samples.observations, samples.history_actions, samples.history_mask)
-        # the phi the critic is fitted on: the online f when the critic trains it, the target f when detached
-        target = not getattr(self.model, "critic_trains_encoder", True)
-        return policy.phi(policy.embed_history(history, samples.actions, target=target))
+        return policy.phi(policy.embed_history(history, samples.actions, target=True))
 
     @th.no_grad()
     def rebuild(self, chunk_size: int = 4096) -> None:
-        """Sigma from the replay buffer with the current f (every stored step if there are at most M)."""
+        """Sigma from the replay buffer with the current target f (every stored step if there are at most M)."""
         assert self.bonus is not None
         buffer: Any = self.model.replay_buffer  # type: ignore[attr-defined]
         positions = buffer._valid_positions()
@@ -354,7 +349,7 @@ class OptimismBonusCallback(BaseCallback):
         return max(1, min(self.refresh_interval, int(self._last_refresh or 0)))
 
     def _reward_bonus(self, phi: th.Tensor) -> th.Tensor:
-        """The hook EPR.train() calls with phi(x_t, a_t) of the replayed batch, the phi the critic is fitted on."""
+        """The hook EPR.train() calls with phi(x_t, a_t) of the replayed batch (target f)."""
         assert self.bonus is not None
         if self._last_refresh is None:
             self.refresh()

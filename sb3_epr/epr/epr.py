@@ -157,7 +157,7 @@ class EPR(OffPolicyAlgorithm):
     :param bonus_refresh_interval: K, gradient updates between two refreshes of Sigma and its Cholesky factor
         (after a warm-up of refreshes at 1, 2, 4, ... updates, while f moves fastest)
     :param bonus_sigma_mode: how Sigma follows the drifting phi: ``"rebuild"`` (default: from scratch every K updates
-        over the buffer with the f the critic reads, eq. 19 as written and count-based) or ``"decay"`` (decayed
+        with the current target f over the buffer, eq. 19 as written and count-based) or ``"decay"`` (decayed
         accumulation of the replayed batches); see :class:`~sb3_epr.common.bonus.OptimismBonusCallback`
     :param bonus_decay: the decay of Sigma per update in ``"decay"`` mode
     :param bonus_rebuild_samples: M, the most buffer transitions a rebuild reads (weighted N / M when N > M)
@@ -535,34 +535,31 @@ class EPR(OffPolicyAlgorithm):
             # 3. Critic on phi, TD target from the target f and the target heads
             use_bonus = self.reward_bonus is not None and self.bonus_coef_value != 0.0
             lcb = use_bonus and self.value_penalty is not None
-            if self.critic_trains_encoder:  # joint: phi from the online f, the critic's gradient reaches f
-                phi = policy.phi(f_normalized)
-            else:  # detached: phi from the target f, no gradient
-                with th.no_grad():
-                    phi = policy.phi(policy.embed_history(history, data.actions, target=True))
             with th.no_grad():
+                # phi(x_t, a_t) from the target f: read by the bonus and, when detached, by the critic
+                phi_target = (
+                    policy.phi(policy.embed_history(history, data.actions, target=True))
+                    if use_bonus or not self.critic_trains_encoder
+                    else None
+                )
                 next_actions, next_log_prob = self.actor.action_log_prob(policy.actor_input(next_history))
                 phi_next = policy.phi(policy.embed_history(next_history, next_actions, target=True))
                 next_q = self.critic_target(phi_next).min(dim=1, keepdim=True).values
                 rewards = data.rewards
                 if use_bonus:
-                    assert self.reward_bonus is not None
-                    # b(x_t, a_t) of the phi the critic is fitted on (detached); in "decay" mode it also feeds Sigma
-                    bonus = self.reward_bonus(phi.detach())
+                    assert self.reward_bonus is not None and phi_target is not None
+                    bonus = self.reward_bonus(phi_target)  # b(x_t, a_t); in "decay" mode it also feeds Sigma
                     bonus_logs.append(bonus.detach())
-                    if lcb:  # LCB: Q^ = Q - beta b at the next action, b on the f that Sigma is built with
+                    if lcb:  # LCB: Q^ = Q - beta b at the next action
                         assert self.value_penalty is not None
-                        phi_next_bonus = (
-                            policy.phi(policy.embed_history(next_history, next_actions))
-                            if self.critic_trains_encoder
-                            else phi_next
-                        )
-                        next_q = next_q + self.bonus_coef_value * self.value_penalty(phi_next_bonus).reshape(-1, 1)
+                        next_q = next_q + self.bonus_coef_value * self.value_penalty(phi_next).reshape(-1, 1)
                     else:  # UCB: r + beta b
                         rewards = rewards + self.bonus_coef_value * bonus.reshape(-1, 1)
                 next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
                 target_q = rewards + (1 - data.dones) * self.gamma * next_q
 
+            phi = policy.phi(f_normalized) if self.critic_trains_encoder else phi_target
+            assert phi is not None
             current_q = self.critic(phi)
             critic_loss = 0.5 * F.mse_loss(current_q, target_q.expand_as(current_q), reduction="none").mean(0).sum()
             logs["critic"].append(critic_loss.detach())
@@ -576,12 +573,11 @@ class EPR(OffPolicyAlgorithm):
 
             # 4. Actor (Algorithm 1, step 7): soft actor-critic on the learned Q
             with _frozen(*model_modules, self.critic):
-                phi_pi = policy.phi(
-                    policy.embed_history(history.detach(), actions_pi, target=not self.critic_trains_encoder)
-                )
-                q_pi = self.critic(phi_pi).min(dim=1, keepdim=True).values
+                q_pi = policy.q_values(history.detach(), actions_pi, target_encoder=not self.critic_trains_encoder)
+                q_pi = q_pi.min(dim=1, keepdim=True).values
                 if lcb:  # the actor maximises Q^ = Q - beta b(x_t, a), b differentiable in a
                     assert self.value_penalty is not None
+                    phi_pi = policy.phi(policy.embed_history(history.detach(), actions_pi, target=True))
                     q_pi = q_pi + self.bonus_coef_value * self.value_penalty(phi_pi).reshape(-1, 1)
                 actor_loss = (ent_coef * log_prob - q_pi).mean()
             logs["actor"].append(actor_loss.detach())
