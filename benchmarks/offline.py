@@ -32,19 +32,30 @@ RESULTS = pathlib.Path(__file__).parent / "results"
 ENV_ID = "Pendulum-v1"
 
 
-def behaviour_dataset(steps: int, episodes: int, seed: int, dataset_id: str) -> tuple[object, list[float]]:
-    """Train the behaviour SAC, then record its stochastic episodes with Minari's DataCollector."""
+def behaviour_dataset(
+    steps: int, episodes: int, seed: int, dataset_id: str, noise: float | None = None
+) -> tuple[object, list[float]]:
+    """
+    Train the behaviour SAC, then record its episodes with Minari's DataCollector.
+
+    :param noise: None: the SAC's own stochastic actions; a float: its deterministic action plus Gaussian noise of
+        this std (in the env's units), a narrower dataset
+    """
     import minari
 
     behaviour = SAC("MlpPolicy", ENV_ID, seed=seed, learning_starts=500)
     behaviour.learn(steps)
     env = minari.DataCollector(gym.make(ENV_ID))
+    rng = np.random.default_rng(seed)
+    low, high = env.action_space.low, env.action_space.high  # type: ignore[attr-defined]
     returns = []
     for episode in range(episodes):
         obs, _ = env.reset(seed=10_000 + episode)
         done, total = False, 0.0
         while not done:
-            action, _ = behaviour.predict(obs, deterministic=False)
+            action, _ = behaviour.predict(obs, deterministic=noise is not None)
+            if noise is not None:
+                action = np.clip(action + noise * rng.normal(size=action.shape), low, high).astype(np.float32)
             obs, reward, terminated, truncated, _ = env.step(action)
             total += float(reward)
             done = terminated or truncated
@@ -74,6 +85,8 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--behaviour-steps", type=int, default=4000)
     parser.add_argument("--episodes", type=int, default=50, help="episodes of 200 steps in the dataset")
+    parser.add_argument("--behaviour-noise", type=float, default=None,
+                        help="record the deterministic behaviour action plus N(0, this^2) noise (default: SAC's sampling)")
     parser.add_argument("--betas", type=float, nargs="+", default=[0.0, 1.0, 5.0])
     parser.add_argument("--ridge", type=float, default=0.01, help="lambda_b of Sigma")
     parser.add_argument("--refresh-interval", type=int, default=500, help="K of the Sigma rebuild")
@@ -89,7 +102,8 @@ def main() -> None:
     os.environ.setdefault("MINARI_DATASETS_PATH", tempfile.mkdtemp(prefix="sb3_epr_minari_"))
 
     start = time.perf_counter()
-    dataset, behaviour_returns = behaviour_dataset(args.behaviour_steps, args.episodes, 0, "pendulum/sac-partial-v0")
+    dataset, behaviour_returns = behaviour_dataset(args.behaviour_steps, args.episodes, 0, "pendulum/sac-partial-v0",
+                                                   args.behaviour_noise)
     behaviour = dict(mean=float(np.mean(behaviour_returns)), std=float(np.std(behaviour_returns)),
                      episodes=len(behaviour_returns), seconds=time.perf_counter() - start)
     print(f"behaviour policy: {behaviour['mean']:.1f} +- {behaviour['std']:.1f} over {len(behaviour_returns)} episodes")
@@ -100,7 +114,7 @@ def main() -> None:
             out.with_suffix(".json").write_text(json.dumps(dict(args=vars(args), behaviour=behaviour, runs=runs), indent=1))
 
     print(f"\n{'policy':<28}{'final eval (mean +- std over seeds)':>38}{'per seed':>30}")
-    print(f"{'behaviour (SAC, stochastic)':<28}{behaviour['mean']:>29.1f} +- {behaviour['std']:<6.1f}")
+    print(f"{'behaviour (SAC)':<28}{behaviour['mean']:>29.1f} +- {behaviour['std']:<6.1f}")
     for beta in args.betas:
         finals = [r["final_eval"] for r in runs if r["beta"] == beta]
         name = "EPR, no pessimism" if beta == 0 else f"EPR-LCB, beta={beta:g}"
