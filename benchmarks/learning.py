@@ -67,31 +67,50 @@ RUNS: dict[str, tuple[str, Callable[[gym.Env], gym.Env] | None, Callable[[Any, i
 }
 
 
-def run_one(name: str, seed: int, steps: int, eval_freq: int, eval_episodes: int) -> dict[str, Any]:
-    env_id, wrapper, factory = RUNS[name]
-    env = make_vec_env(env_id, n_envs=1, seed=seed, wrapper_class=wrapper)
-    eval_env = make_vec_env(env_id, n_envs=1, seed=10_000 + seed, wrapper_class=wrapper)
-    model = factory(env, seed)
-    callback = EvalCallback(
+def deterministic_eval(eval_env: Any, eval_freq: int, eval_episodes: int, **kwargs: Any) -> EvalCallback:
+    """The evaluation protocol of every learning benchmark: SB3's EvalCallback, deterministic, no printing."""
+    return EvalCallback(
         eval_env,
         eval_freq=eval_freq,
         n_eval_episodes=eval_episodes,
         deterministic=True,
         verbose=0,
         log_path=tempfile.mkdtemp(),
+        **kwargs,
     )
+
+
+def curve_of(callback: EvalCallback) -> dict[str, list]:
+    """The evaluation curve an EvalCallback recorded: steps and the mean return of each evaluation."""
+    returns = np.asarray(callback.evaluations_results).mean(axis=1)
+    return {
+        "timesteps": [int(t) for t in callback.evaluations_timesteps],
+        "mean_returns": [float(r) for r in returns],
+    }
+
+
+def final_statistics(done: list[dict[str, Any]]) -> dict[str, float]:
+    """Mean/std over seeds of the last evaluation, mean of the best one, mean wall time."""
+    last = np.array([r["mean_returns"][-1] for r in done])
+    best = np.array([max(r["mean_returns"]) for r in done])
+    return {
+        "final_mean": float(last.mean()),
+        "final_std": float(last.std()),
+        "best_mean": float(best.mean()),
+        "wall_s_mean": float(np.mean([r["wall_s"] for r in done])),
+    }
+
+
+def run_one(name: str, seed: int, steps: int, eval_freq: int, eval_episodes: int) -> dict[str, Any]:
+    env_id, wrapper, factory = RUNS[name]
+    env = make_vec_env(env_id, n_envs=1, seed=seed, wrapper_class=wrapper)
+    eval_env = make_vec_env(env_id, n_envs=1, seed=10_000 + seed, wrapper_class=wrapper)
+    model = factory(env, seed)
+    callback = deterministic_eval(eval_env, eval_freq, eval_episodes)
     start = time.perf_counter()
     model.learn(steps, callback=callback)
     wall = time.perf_counter() - start
-    returns = np.asarray(callback.evaluations_results).mean(axis=1)
-    return {
-        "run": name,
-        "env": env_id,
-        "seed": seed,
-        "timesteps": [int(t) for t in callback.evaluations_timesteps],
-        "mean_returns": [float(r) for r in returns],
-        "wall_s": wall,
-    }
+    return {"run": name, "env": env_id, "seed": seed, **curve_of(callback), "wall_s": wall}
 
 
 def summarize(results: dict[str, dict[str, Any]], runs: list[str]) -> list[dict[str, Any]]:
@@ -100,18 +119,13 @@ def summarize(results: dict[str, dict[str, Any]], runs: list[str]) -> list[dict[
         done = [r for key, r in results.items() if key.split("@")[0] == name]
         if not done:
             continue
-        last = np.array([r["mean_returns"][-1] for r in done])
-        best = np.array([max(r["mean_returns"]) for r in done])
         area = np.array([np.mean(r["mean_returns"]) for r in done])  # mean over the evaluations: learning speed
         rows.append(
             {
                 "run": name,
                 "seeds": len(done),
-                "final_mean": float(last.mean()),
-                "final_std": float(last.std()),
-                "best_mean": float(best.mean()),
+                **final_statistics(done),
                 "mean_over_evals": float(area.mean()),
-                "wall_s_mean": float(np.mean([r["wall_s"] for r in done])),
             }
         )
     return rows

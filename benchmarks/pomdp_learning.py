@@ -21,7 +21,7 @@ import argparse
 import json
 import pathlib
 import shutil
-import tempfile
+import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -35,6 +35,9 @@ from stable_baselines3.common.env_util import make_vec_env
 
 import sb3_epr  # noqa: F401  (registers the NoVel-v5 envs)
 from sb3_epr import EPR
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from learning import curve_of, deterministic_eval, final_statistics  # the shared evaluation protocol
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 CHECKPOINTS = pathlib.Path.home() / ".cache" / "sb3_epr" / "pomdp_learning"
@@ -124,14 +127,8 @@ def run_one(
     if state is not None and state["config"] != config:
         state = None
     wall_offset = 0.0 if state is None else state["wall_s"]
-    callback = EvalCallback(
-        eval_env,
-        eval_freq=eval_freq,
-        n_eval_episodes=eval_episodes,
-        deterministic=True,
-        verbose=0,
-        log_path=tempfile.mkdtemp(),
-        callback_after_eval=Checkpoint(checkpoint_dir, config, wall_offset),
+    callback = deterministic_eval(
+        eval_env, eval_freq, eval_episodes, callback_after_eval=Checkpoint(checkpoint_dir, config, wall_offset)
     )
     remaining = steps
     if state is not None:
@@ -144,14 +141,12 @@ def run_one(
     start = time.perf_counter()
     model.learn(remaining, callback=callback, reset_num_timesteps=state is None)
     wall = wall_offset + time.perf_counter() - start
-    returns = np.asarray(callback.evaluations_results).mean(axis=1)
     shutil.rmtree(checkpoint_dir, ignore_errors=True)
     return {
         "run": name,
         "env": ENV_ID,
         "seed": seed,
-        "timesteps": [int(t) for t in callback.evaluations_timesteps],
-        "mean_returns": [float(r) for r in returns],
+        **curve_of(callback),
         "wall_s": wall,
         "resumed_at": None if state is None else state["num_timesteps"],
     }
@@ -182,18 +177,7 @@ def summarize(results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
         done = [r for r in results.values() if r["run"] == name]
         if not done:
             continue
-        last = np.array([r["mean_returns"][-1] for r in done])
-        best = np.array([max(r["mean_returns"]) for r in done])
-        rows.append(
-            {
-                "run": name,
-                "seeds": sorted(r["seed"] for r in done),
-                "final_mean": float(last.mean()),
-                "final_std": float(last.std()),
-                "best_mean": float(best.mean()),
-                "wall_s_mean": float(np.mean([r["wall_s"] for r in done])),
-            }
-        )
+        rows.append({"run": name, "seeds": sorted(r["seed"] for r in done), **final_statistics(done)})
     return rows
 
 
