@@ -4,7 +4,8 @@ Cost of the elliptical bonus per EPR update, at n = 256 and n = 1024 (default si
 For each n it times train() without the bonus and with it (the callback attached, Sigma built) in ``--rounds``
 paired blocks of ``--updates`` updates, in CPU time of this process (one torch thread, so the other processes of a
 shared machine do not count), and takes the median of the per-round ratios; one rebuild of Sigma (buffer pass +
-Cholesky) is timed apart and amortised over K updates.
+Cholesky) is timed apart and amortised over K updates. A last row repeats n = 1024 at the paper's network sizes
+(f, g 1024 x 3, W3 1024, d = 256: what n = 1024 goes with, see ``zoo_configs/epr_paper.yml``).
 Prints a table and writes ``benchmarks/results/bonus_cost.json``.
 
     .venv/bin/python benchmarks/bonus_cost.py
@@ -13,6 +14,7 @@ Prints a table and writes ``benchmarks/results/bonus_cost.json``.
 import argparse
 import json
 import pathlib
+import sys
 import time
 
 import numpy as np
@@ -20,6 +22,9 @@ import torch as th
 
 from sb3_epr import EPR
 from sb3_epr.common.bonus import OptimismBonusCallback
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from speed import PAPER_EPR  # the paper's network sizes, in one place
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 
@@ -31,9 +36,11 @@ def timed_train(model: EPR, updates: int) -> float:
     return (time.process_time() - start) / updates
 
 
-def measure(n: int, updates: int, rounds: int, refresh_interval: int) -> dict:
-    model = EPR("MlpPolicy", "Pendulum-v1", n_random_features=n, learning_starts=1000, seed=0,
-                bonus_refresh_interval=refresh_interval)
+def measure(n: int, updates: int, rounds: int, refresh_interval: int, paper: bool = False) -> dict:
+    """:param paper: the paper's network sizes (speed.py's PAPER_EPR, n = 1024) instead of the CPU defaults"""
+    sizes = {**PAPER_EPR, "n_random_features": n} if paper else {"n_random_features": n}
+    model = EPR("MlpPolicy", "Pendulum-v1", learning_starts=1000, seed=0, bonus_refresh_interval=refresh_interval,
+                **sizes)
     model.learn(1001)  # fills the buffer with 1001 transitions
     callback = OptimismBonusCallback(bonus_coef=1.0)
     callback.init_callback(model)
@@ -62,7 +69,8 @@ def measure(n: int, updates: int, rounds: int, refresh_interval: int) -> dict:
         callback.bonus(phi)
     solve = (time.process_time() - start) / 50
     amortised = rebuild / refresh_interval
-    return dict(n=n, update_s=t_plain, update_with_bonus_s=t_bonus, solve_s=solve, rebuild_s=rebuild,
+    return dict(n=n, sizes="paper" if paper else "default",
+                update_s=t_plain, update_with_bonus_s=t_bonus, solve_s=solve, rebuild_s=rebuild,
                 refresh_interval=refresh_interval, ratio_per_round=ratios.tolist(),
                 overhead_measured=float(np.median(ratios)) - 1 + amortised / t_plain,
                 overhead_solve=(solve + amortised) / t_plain)
@@ -74,13 +82,17 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=10, help="updates per timed block")
     parser.add_argument("--rounds", type=int, default=20, help="paired (plain, bonus) blocks per size")
     parser.add_argument("--refresh-interval", type=int, default=1000)
+    parser.add_argument("--paper-rounds", type=int, default=6, help="rounds of the paper-size row (0: skip it)")
     args = parser.parse_args()
     th.set_num_threads(1)
     rows = [measure(n, args.updates, args.rounds, args.refresh_interval) for n in args.sizes]
-    print(f"{'n':>6}{'update ms':>11}{'+bonus ms':>11}{'solve ms':>10}{'rebuild ms':>12}"
+    if args.paper_rounds > 0:  # n = 1024 is what the paper's sizes pair with (zoo_configs/epr_paper.yml)
+        rows.append(measure(1024, args.updates, args.paper_rounds, args.refresh_interval, paper=True))
+    print(f"{'sizes':>8}{'n':>6}{'update ms':>11}{'+bonus ms':>11}{'solve ms':>10}{'rebuild ms':>12}"
           f"{'overhead (train)':>18}{'overhead (solve)':>18}")
     for r in rows:
-        print(f"{r['n']:>6}{r['update_s'] * 1e3:>11.2f}{r['update_with_bonus_s'] * 1e3:>11.2f}{r['solve_s'] * 1e3:>10.2f}"
+        print(f"{r['sizes']:>8}{r['n']:>6}"
+              f"{r['update_s'] * 1e3:>11.2f}{r['update_with_bonus_s'] * 1e3:>11.2f}{r['solve_s'] * 1e3:>10.2f}"
               f"{r['rebuild_s'] * 1e3:>12.1f}{r['overhead_measured']:>18.1%}{r['overhead_solve']:>18.1%}")
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "bonus_cost.json").write_text(json.dumps(dict(args=vars(args), rows=rows), indent=1))
