@@ -22,6 +22,7 @@ import argparse
 import json
 import pathlib
 import statistics
+import sys
 import time
 from typing import Any
 
@@ -36,6 +37,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from sb3_epr import EPR
 from sb3_epr.common.buffers import HistoryReplayBuffer
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from image_buffer_memory import array_bytes  # the buffer's numpy bytes, counted in one place
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 PAPER_EPR = dict(
@@ -150,20 +154,10 @@ def paper_sizes(name: str, model: BaseAlgorithm, device: str, n_updates: int, re
 def buffer_bytes(env_id: str) -> dict[str, Any]:
     env = gym.make(env_id)
     size = 10_000
-
-    def nbytes(buffer: Any) -> int:
-        total = 0
-        for value in vars(buffer).values():
-            if isinstance(value, np.ndarray):
-                total += value.nbytes
-            elif isinstance(value, dict):
-                total += sum(v.nbytes for v in value.values() if isinstance(v, np.ndarray))
-        return total
-
-    sb3 = nbytes(ReplayBuffer(size, env.observation_space, env.action_space, "cpu")) / size
+    sb3 = array_bytes(ReplayBuffer(size, env.observation_space, env.action_space, "cpu")) / size
     row: dict[str, Any] = {"env": env_id, "sb3_replay_buffer": sb3}
     for length in (1, 8):
-        ours = nbytes(HistoryReplayBuffer(size, env.observation_space, env.action_space, "cpu", history_length=length))
+        ours = array_bytes(HistoryReplayBuffer(size, env.observation_space, env.action_space, "cpu", history_length=length))
         row[f"history_L{length}"] = ours / size
         row[f"ratio_L{length}"] = ours / size / sb3
     return row
