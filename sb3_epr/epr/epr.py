@@ -573,12 +573,18 @@ class EPR(OffPolicyAlgorithm):
 
             # 4. Actor (Algorithm 1, step 7): soft actor-critic on the learned Q
             with _frozen(*model_modules, self.critic):
-                q_pi = policy.q_values(history.detach(), actions_pi, target_encoder=not self.critic_trains_encoder)
-                q_pi = q_pi.min(dim=1, keepdim=True).values
-                if lcb:  # the actor maximises Q^ = Q - beta b(x_t, a), b differentiable in a
+                phi_pi = policy.phi(
+                    policy.embed_history(history.detach(), actions_pi, target=not self.critic_trains_encoder)
+                )
+                q_pi = self.critic(phi_pi).min(dim=1, keepdim=True).values
+                if lcb:  # the actor maximises Q^ = Q - beta b(x_t, a), b differentiable in a (target f, as Sigma)
                     assert self.value_penalty is not None
-                    phi_pi = policy.phi(policy.embed_history(history.detach(), actions_pi, target=True))
-                    q_pi = q_pi + self.bonus_coef_value * self.value_penalty(phi_pi).reshape(-1, 1)
+                    phi_pi_target = (
+                        policy.phi(policy.embed_history(history.detach(), actions_pi, target=True))
+                        if self.critic_trains_encoder
+                        else phi_pi
+                    )
+                    q_pi = q_pi + self.bonus_coef_value * self.value_penalty(phi_pi_target).reshape(-1, 1)
                 actor_loss = (ent_coef * log_prob - q_pi).mean()
             logs["actor"].append(actor_loss.detach())
             self.actor.optimizer.zero_grad()
