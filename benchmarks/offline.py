@@ -25,6 +25,7 @@ import numpy as np
 import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.evaluation import evaluate_policy
+from torch.nn import functional as F
 
 from sb3_epr import EPR
 
@@ -33,13 +34,15 @@ ENV_ID = "Pendulum-v1"
 
 
 def behaviour_dataset(
-    steps: int, episodes: int, seed: int, dataset_id: str, noise: float | None = None
+    steps: int, episodes: int, seed: int, dataset_id: str, noise: float | None = None, random_episodes: int = 0
 ) -> tuple[object, list[float]]:
     """
     Train the behaviour SAC, then record its episodes with Minari's DataCollector.
 
     :param noise: None: the SAC's own stochastic actions; a float: its deterministic action plus Gaussian noise of
         this std (in the env's units), a narrower dataset
+    :param random_episodes: episodes of uniformly random actions recorded after the SAC's (a mixed dataset; the
+        behaviour return is then the mean over all episodes, the mixture's own return)
     """
     import minari
 
@@ -49,12 +52,14 @@ def behaviour_dataset(
     rng = np.random.default_rng(seed)
     low, high = env.action_space.low, env.action_space.high  # type: ignore[attr-defined]
     returns = []
-    for episode in range(episodes):
+    for episode in range(episodes + random_episodes):
         obs, _ = env.reset(seed=10_000 + episode)
         done, total = False, 0.0
         while not done:
             action, _ = behaviour.predict(obs, deterministic=noise is not None)
-            if noise is not None:
+            if episode >= episodes:
+                action = rng.uniform(low, high).astype(np.float32)
+            elif noise is not None:
                 action = np.clip(action + noise * rng.normal(size=action.shape), low, high).astype(np.float32)
             obs, reward, terminated, truncated, _ = env.step(action)
             total += float(reward)
@@ -64,6 +69,45 @@ def behaviour_dataset(
                                  author="sb3_epr benchmarks")
     env.close()
     return dataset, returns
+
+
+class BehaviourCloning:
+    """
+    A reference, not a baseline of the issue: an MLP (256, 256) regressing the dataset's actions on its observations.
+
+    It shows whether the data hold a good policy that enough pessimism could recover (``predict`` as SB3's, so that
+    ``evaluate_policy`` runs it).
+    """
+
+    def __init__(self, dataset: object, seed: int, steps: int = 3000):
+        th.manual_seed(seed)
+        episodes = list(dataset.iterate_episodes())  # type: ignore[attr-defined]
+        obs = th.tensor(np.concatenate([e.observations[:-1] for e in episodes]), dtype=th.float32)
+        actions = th.tensor(np.concatenate([e.actions for e in episodes]), dtype=th.float32)
+        self.scale = float(np.abs(gym.make(ENV_ID).action_space.high).max())  # type: ignore[attr-defined]
+        self.net = th.nn.Sequential(th.nn.Linear(obs.shape[1], 256), th.nn.ReLU(), th.nn.Linear(256, 256),
+                                    th.nn.ReLU(), th.nn.Linear(256, actions.shape[1]), th.nn.Tanh())
+        optimizer = th.optim.Adam(self.net.parameters(), lr=1e-3)
+        generator = th.Generator().manual_seed(seed)
+        for _ in range(steps):
+            index = th.randint(0, len(obs), (256,), generator=generator)
+            loss = F.mse_loss(self.net(obs[index]), actions[index] / self.scale)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+
+    def predict(self, observation: np.ndarray, state: object = None, episode_start: object = None,
+                deterministic: bool = True) -> tuple[np.ndarray, None]:
+        with th.no_grad():
+            return self.net(th.as_tensor(observation, dtype=th.float32)).numpy() * self.scale, None
+
+
+def behaviour_cloning_run(dataset: object, seed: int, args: argparse.Namespace) -> dict:
+    eval_env = gym.make(ENV_ID)
+    eval_env.reset(seed=2000 + seed)
+    mean, std = evaluate_policy(BehaviourCloning(dataset, seed), eval_env, n_eval_episodes=args.eval_episodes)
+    print(f"  behaviour cloning seed={seed} eval={mean:.1f}", flush=True)
+    return dict(seed=seed, final_eval=float(mean), eval_std=float(std))
 
 
 def offline_run(dataset: object, beta: float, seed: int, args: argparse.Namespace) -> dict:
@@ -87,6 +131,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=50, help="episodes of 200 steps in the dataset")
     parser.add_argument("--behaviour-noise", type=float, default=None,
                         help="record the deterministic behaviour action plus N(0, this^2) noise (default: SAC's sampling)")
+    parser.add_argument("--random-episodes", type=int, default=0,
+                        help="episodes of uniformly random actions added to the dataset (a mixed dataset)")
     parser.add_argument("--betas", type=float, nargs="+", default=[0.0, 1.0, 5.0])
     parser.add_argument("--ridge", type=float, default=0.01, help="lambda_b of Sigma")
     parser.add_argument("--refresh-interval", type=int, default=500, help="K of the Sigma rebuild")
@@ -103,21 +149,29 @@ def main() -> None:
 
     start = time.perf_counter()
     dataset, behaviour_returns = behaviour_dataset(args.behaviour_steps, args.episodes, 0, "pendulum/sac-partial-v0",
-                                                   args.behaviour_noise)
+                                                   args.behaviour_noise, args.random_episodes)
     behaviour = dict(mean=float(np.mean(behaviour_returns)), std=float(np.std(behaviour_returns)),
-                     episodes=len(behaviour_returns), seconds=time.perf_counter() - start)
+                     episodes=len(behaviour_returns), seconds=time.perf_counter() - start,
+                     sac_mean=float(np.mean(behaviour_returns[: args.episodes])),
+                     random_mean=float(np.mean(behaviour_returns[args.episodes:])) if args.random_episodes else None)
     print(f"behaviour policy: {behaviour['mean']:.1f} +- {behaviour['std']:.1f} over {len(behaviour_returns)} episodes")
+    if args.random_episodes:
+        print(f"  of which SAC episodes {behaviour['sac_mean']:.1f}, random-action episodes {behaviour['random_mean']:.1f}")
     runs: list[dict] = []
+    cloning = [behaviour_cloning_run(dataset, seed, args) for seed in args.seeds]
     for seed in args.seeds:
         for beta in args.betas:
             runs.append(offline_run(dataset, beta, seed, args))
-            out.with_suffix(".json").write_text(json.dumps(dict(args=vars(args), behaviour=behaviour, runs=runs), indent=1))
+            out.with_suffix(".json").write_text(json.dumps(
+                dict(args=vars(args), behaviour=behaviour, behaviour_cloning=cloning, runs=runs), indent=1))
 
     print(f"\n{'policy':<28}{'final eval (mean +- std over seeds)':>38}{'per seed':>30}")
     print(f"{'behaviour (SAC)':<28}{behaviour['mean']:>29.1f} +- {behaviour['std']:<6.1f}")
+    rows = [("behaviour cloning (ref.)", [r["final_eval"] for r in cloning])]
     for beta in args.betas:
-        finals = [r["final_eval"] for r in runs if r["beta"] == beta]
         name = "EPR, no pessimism" if beta == 0 else f"EPR-LCB, beta={beta:g}"
+        rows.append((name, [r["final_eval"] for r in runs if r["beta"] == beta]))
+    for name, finals in rows:
         per_seed = " ".join(f"{x:.0f}" for x in finals)
         print(f"{name:<28}{np.mean(finals):>29.1f} +- {np.std(finals):<6.1f}{per_seed:>30}")
 

@@ -1,0 +1,117 @@
+"""
+Why the LCB cannot rescue EPR on a narrow expert dataset: how finely does the bonus b(x, a) resolve actions?
+
+1. The expert dataset of ``offline.py`` (SB3's SAC after ``--behaviour-steps``, its deterministic action plus
+   N(0, ``--behaviour-noise``^2), ``--episodes`` episodes), built locally with Minari.
+2. EPR trained offline on it for ``--gradient-steps`` updates, once per beta in ``--betas``.
+3. On ``--states`` dataset transitions, b, Q = min_j Q_j and Q^ = Q - beta b are evaluated on a grid of
+   ``--grid`` actions in [-1, 1] (the actor's units), with Sigma freshly rebuilt from the dataset with the current
+   target f. Reported, as mean |. - a_data| over the states: the action of least bonus, of largest Q and of largest
+   Q^, the actor's deterministic action; and the spread of b and of Q over the grid.
+
+If the least-bonus action sits further from the data action than the scale of the data actions themselves, no
+beta can make the LCB's actor act like the data. Prints a table and writes
+``benchmarks/results/offline_bonus_resolution.json``.
+
+    .venv/bin/python benchmarks/offline_bonus_resolution.py
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import tempfile
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_epr import EPR
+from sb3_epr.common.bonus import OptimismBonusCallback
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from offline import ENV_ID, behaviour_dataset  # the same dataset builder as the offline benchmark
+
+RESULTS = pathlib.Path(__file__).parent / "results"
+
+
+@th.no_grad()
+def resolution(model: EPR, beta: float, states: int, grid_size: int) -> dict:
+    """b, Q and Q^ over an action grid at dataset states, against the data's own action (1-D actions)."""
+    policy = model.policy
+    data = model.replay_buffer.sample(states)
+    callback = OptimismBonusCallback(bonus_coef=1.0)  # only to rebuild Sigma with the current target f
+    callback.init_callback(model)
+    callback.refresh()
+    assert callback.bonus is not None
+    grid = th.linspace(-1.0, 1.0, grid_size)
+    history = policy.history_features(data.observations, data.history_actions, data.history_mask)
+    actor_actions = model.actor(policy.actor_input(history), deterministic=True)[:, 0]
+    histories = history.repeat_interleave(grid_size, 0)
+    actions = grid.repeat(states).reshape(-1, 1)
+    bonus = callback.bonus(policy.phi(policy.embed_history(histories, actions, target=True))).reshape(states, -1)
+    q = model.critic(policy.phi(policy.embed_history(histories, actions))).min(dim=1).values.reshape(states, -1)
+    q_hat = q - beta * bonus
+    data_actions = data.actions[:, 0]
+
+    def distance(actions: th.Tensor) -> float:
+        return float((actions - data_actions).abs().mean())
+
+    return dict(
+        least_bonus=distance(grid[bonus.argmin(1)]),
+        largest_q=distance(grid[q.argmax(1)]),
+        largest_q_hat=distance(grid[q_hat.argmax(1)]),
+        actor=distance(actor_actions),
+        data_action_scale=float(data_actions.abs().mean()),
+        grid_step=float(grid[1] - grid[0]),
+        bonus_spread=float((bonus.max(1).values - bonus.min(1).values).mean()),
+        bonus_at_data_mean=float(callback.bonus(policy.phi(policy.embed_history(history, data.actions, True))).mean()),
+        q_spread=float((q.max(1).values - q.min(1).values).mean()),
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--behaviour-steps", type=int, default=10_000)
+    parser.add_argument("--behaviour-noise", type=float, default=0.1)
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--betas", type=float, nargs="+", default=[0.0, 5.0, 50.0])
+    parser.add_argument("--gradient-steps", type=int, default=3000)
+    parser.add_argument("--states", type=int, default=300)
+    parser.add_argument("--grid", type=int, default=81)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=str(RESULTS / "offline_bonus_resolution.json"))
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    os.environ.setdefault("MINARI_DATASETS_PATH", tempfile.mkdtemp(prefix="sb3_epr_minari_"))
+    dataset, returns = behaviour_dataset(
+        args.behaviour_steps, args.episodes, 0, "pendulum/sac-expert-v0", args.behaviour_noise
+    )
+    print(f"behaviour policy: {np.mean(returns):.1f} over {len(returns)} episodes")
+    rows = []
+    for beta in args.betas:
+        model = EPR("MlpPolicy", ENV_ID, seed=args.seed, bonus_coef=beta, bonus_ridge=0.01, bonus_refresh_interval=500)
+        model.learn_offline(dataset, gradient_steps=args.gradient_steps, log_interval=0)
+        eval_env = gym.make(ENV_ID)
+        eval_env.reset(seed=2000 + args.seed)
+        mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
+        np.random.seed(args.seed)  # the same dataset states for every beta
+        rows.append(dict(beta=beta, eval_return=float(mean), **resolution(model, beta, args.states, args.grid)))
+        print(f"  beta={beta:g} eval={mean:.1f}", flush=True)
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(dict(args=vars(args), behaviour_return=float(np.mean(returns)), rows=rows), indent=1))
+    print("\nmean |action - data action| over dataset states (actor's units, actions in [-1, 1])")
+    header = ("beta", "eval", "least b", "max Q", "max Q^", "actor", "|a_data|", "b spread", "b(data)", "Q spread")
+    print("".join(f"{name:>10}" for name in header))
+    for r in rows:
+        values = (r["beta"], r["eval_return"], r["least_bonus"], r["largest_q"], r["largest_q_hat"], r["actor"],
+                  r["data_action_scale"], r["bonus_spread"], r["bonus_at_data_mean"], r["q_spread"])
+        print(f"{values[0]:>10g}{values[1]:>10.1f}" + "".join(f"{v:>10.3f}" for v in values[2:]))
+
+
+if __name__ == "__main__":
+    main()
