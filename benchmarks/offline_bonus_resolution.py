@@ -14,6 +14,7 @@ beta can make the LCB's actor act like the data. Prints a table and writes
 ``benchmarks/results/offline_bonus_resolution.json``.
 
     .venv/bin/python benchmarks/offline_bonus_resolution.py
+    .venv/bin/python benchmarks/offline_bonus_resolution.py --paper-sizes --betas 50 --out benchmarks/results/...
 """
 
 import argparse
@@ -33,6 +34,7 @@ from sb3_epr.common.bonus import OptimismBonusCallback
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from offline import ENV_ID, behaviour_dataset  # the same dataset builder as the offline benchmark
+from speed import PAPER_EPR  # the paper's network sizes
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 
@@ -83,6 +85,7 @@ def main() -> None:
     parser.add_argument("--grid", type=int, default=81)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--paper-sizes", action="store_true", help="f, g 1024 x 3, d = 256, n = 1024 (slow on a CPU)")
     parser.add_argument("--out", default=str(RESULTS / "offline_bonus_resolution.json"))
     args = parser.parse_args()
     th.set_num_threads(1)
@@ -93,7 +96,10 @@ def main() -> None:
     print(f"behaviour policy: {np.mean(returns):.1f} over {len(returns)} episodes")
     rows = []
     for beta in args.betas:
-        model = EPR("MlpPolicy", ENV_ID, seed=args.seed, bonus_coef=beta, bonus_ridge=0.01, bonus_refresh_interval=500)
+        sizes = PAPER_EPR if args.paper_sizes else {}
+        model = EPR(
+            "MlpPolicy", ENV_ID, seed=args.seed, bonus_coef=beta, bonus_ridge=0.01, bonus_refresh_interval=500, **sizes
+        )
         model.learn_offline(dataset, gradient_steps=args.gradient_steps, log_interval=0)
         eval_env = gym.make(ENV_ID)
         eval_env.reset(seed=2000 + args.seed)
