@@ -84,7 +84,7 @@ class BehaviourCloning:
         episodes = list(dataset.iterate_episodes())  # type: ignore[attr-defined]
         obs = th.tensor(np.concatenate([e.observations[:-1] for e in episodes]), dtype=th.float32)
         actions = th.tensor(np.concatenate([e.actions for e in episodes]), dtype=th.float32)
-        self.scale = float(np.abs(gym.make(ENV_ID).action_space.high).max())  # type: ignore[attr-defined]
+        self.scale = float(np.abs(dataset.action_space.high).max())  # type: ignore[attr-defined]
         self.net = th.nn.Sequential(th.nn.Linear(obs.shape[1], 256), th.nn.ReLU(), th.nn.Linear(256, 256),
                                     th.nn.ReLU(), th.nn.Linear(256, actions.shape[1]), th.nn.Tanh())
         optimizer = th.optim.Adam(self.net.parameters(), lr=1e-3)
