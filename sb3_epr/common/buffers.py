@@ -9,6 +9,7 @@ Steps that lie before the start of the episode of ``o_t`` (or that were already 
 buffer's write head) are zero-padded and flagged ``False`` in the window's mask.
 """
 
+from collections.abc import Iterator
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -192,8 +193,87 @@ class HistoryReplayBuffer(ReplayBuffer):
             self.full = True
             self.pos = 0
 
+    def add_transitions(
+        self,
+        observations: np.ndarray | dict[str, np.ndarray],
+        next_observations: np.ndarray | dict[str, np.ndarray],
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        terminations: np.ndarray,
+        truncations: np.ndarray,
+    ) -> None:
+        """
+        Store N time-ordered transitions of a single env at once (vectorised; an offline dataset, say).
+
+        The same as N calls of :meth:`add` with ``done = terminated or truncated`` and
+        ``TimeLimit.truncated = truncated and not terminated``, in time order, continuing the current episode.
+
+        :param observations: o_t, ``(N, *obs_shape)`` (a dict of such for Dict spaces)
+        :param next_observations: o_{t+1}, same shape
+        :param actions: a_t, scaled to [-1, 1], ``(N, action_dim)``
+        :param rewards: r_t, ``(N,)``
+        :param terminations: where the episode terminated at t, ``(N,)``
+        :param truncations: where it was cut at t (time limit, end of the data), ``(N,)``
+        """
+        if self.n_envs != 1 or self.optimize_memory_usage:
+            raise ValueError("add_transitions() needs a buffer with n_envs=1 and optimize_memory_usage=False")
+        obs_arrays = self._as_batch_arrays(observations)
+        next_arrays = self._as_batch_arrays(next_observations)
+        actions = np.asarray(actions, dtype=np.float32).reshape(-1, self.action_dim)
+        n_steps = len(actions)
+        rewards = np.asarray(rewards, dtype=np.float32).reshape(n_steps)
+        terminations = np.asarray(terminations, dtype=bool).reshape(n_steps)
+        truncations = np.asarray(truncations, dtype=bool).reshape(n_steps)
+        for key in obs_arrays:
+            if len(obs_arrays[key]) != n_steps or len(next_arrays[key]) != n_steps:
+                raise ValueError(f"observations '{key}' must have one row per action ({n_steps})")
+            _check_finite(f"observation '{key}'", obs_arrays[key])
+            _check_finite(f"next observation '{key}'", next_arrays[key])
+        _check_finite("reward", rewards)
+        dones = terminations | truncations
+        # Index of each step inside its episode, the first episode continuing the current one
+        index = np.arange(n_steps)
+        starts_episode = np.concatenate([[False], dones[:-1]])
+        episode_start = np.maximum.accumulate(np.where(starts_episode, index, 0))
+        steps = index - episode_start
+        first_end = int(np.argmax(starts_episode)) if starts_episode.any() else n_steps
+        steps[:first_end] += int(self._current_episode_step[0])
+        episode_steps = np.minimum(steps, _MAX_EPISODE_STEP)
+        timeouts = truncations & ~terminations
+
+        done_so_far = 0
+        while done_so_far < n_steps:  # contiguous chunks up to the end of the ring
+            count = min(n_steps - done_so_far, self.buffer_size - self.pos)
+            rows, slots = slice(done_so_far, done_so_far + count), slice(self.pos, self.pos + count)
+            for key in obs_arrays:
+                self.observations[key][slots, 0] = obs_arrays[key][rows]
+                self.next_observations[key][slots, 0] = next_arrays[key][rows]
+            self.actions[slots, 0] = actions[rows]
+            self.rewards[slots, 0] = rewards[rows]
+            self.dones[slots, 0] = dones[rows]
+            if self.handle_timeout_termination:
+                self.timeouts[slots, 0] = timeouts[rows]
+            self.episode_steps[slots, 0] = episode_steps[rows]
+            done_so_far += count
+            self.pos += count
+            if self.pos == self.buffer_size:
+                self.full = True
+                self.pos = 0
+        self._current_episode_step[0] = 0 if dones[-1] else int(steps[-1]) + 1
+
+    def _as_batch_arrays(self, obs: np.ndarray | dict[str, np.ndarray]) -> ObsArrays:
+        if self.is_dict:
+            if not isinstance(obs, dict):
+                raise ValueError(f"Expected a dict of observations with keys {sorted(self._obs_spaces)}")
+            return {key: np.asarray(obs[key]).reshape((-1, *self._obs_shapes[key])) for key in self._obs_spaces}
+        return {_BOX_KEY: np.asarray(obs).reshape((-1, *self._obs_shapes[_BOX_KEY]))}
+
     # ------------------------------------------------------------------ reading
-    def _valid_positions(self) -> np.ndarray:
+    def stored_size(self) -> int:
+        """How many transitions may be sampled (all envs together)."""
+        return len(self.valid_positions()) * self.n_envs
+
+    def valid_positions(self) -> np.ndarray:
         """Positions that may be sampled as t."""
         if not self.full:
             return np.arange(self.pos)
@@ -299,6 +379,50 @@ class HistoryReplayBuffer(ReplayBuffer):
             dones=self.to_torch(terminated.astype(np.float32).reshape(-1, 1)),
             rewards=self.to_torch(rewards.astype(np.float32)),
         )
+
+    def samples_at(
+        self, batch_inds: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None
+    ) -> HistoryReplayBufferSamples:
+        """
+        The windows of the transitions at given positions and envs (a batch of :meth:`sample` with chosen indices).
+
+        :param batch_inds: positions t, among :meth:`valid_positions`
+        :param env_indices: the env of each
+        :param env: associated VecNormalize
+        """
+        return self._get_samples(np.asarray(batch_inds), env=env, env_indices=np.asarray(env_indices))
+
+    def stored_transitions(
+        self, max_samples: int, chunk_size: int = 4096, env: VecNormalize | None = None
+    ) -> tuple[Iterator[HistoryReplayBufferSamples], float]:
+        """
+        Every stored transition (when there are at most ``max_samples``), or ``max_samples`` of them drawn
+        uniformly with replacement, in chunks; and the weight N / M that makes the drawn ones stand for all N.
+
+        :param max_samples: M
+        :param chunk_size: transitions per chunk
+        :param env: associated VecNormalize
+        :return: an iterator of chunks, and the weight of each transition (1.0 when all are returned)
+        """
+        positions = self.valid_positions()
+        n_stored = len(positions) * self.n_envs
+        if n_stored == 0:
+            raise RuntimeError("The replay buffer is empty: it holds no transition yet")
+        if n_stored <= max_samples:
+            batch_inds = np.repeat(positions, self.n_envs)
+            env_inds = np.tile(np.arange(self.n_envs), len(positions))
+            weight = 1.0
+        else:
+            batch_inds = positions[np.random.randint(0, len(positions), size=max_samples)]
+            env_inds = np.random.randint(0, self.n_envs, size=max_samples)
+            weight = n_stored / max_samples
+
+        def chunks() -> Iterator[HistoryReplayBufferSamples]:
+            for start in range(0, len(batch_inds), chunk_size):
+                stop = start + chunk_size
+                yield self._get_samples(batch_inds[start:stop], env=env, env_indices=env_inds[start:stop])
+
+        return chunks(), weight
 
     def sample_observations(self, n_observations: int, env: VecNormalize | None = None) -> th.Tensor | TensorDict:
         """

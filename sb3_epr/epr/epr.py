@@ -1,28 +1,27 @@
 """
 EPR: Energy-based Predictive Representations, as an SB3 off-policy algorithm.
 
-One gradient step of :meth:`EPR.train` (Algorithm 1, steps 4-7), in the order the code runs it:
+:meth:`EPR.train` is Algorithm 1 (steps 4-7); each gradient step runs these named steps, in this order:
 
-1. representation: f~ = f(x_t, a_t)/||f||, g(o_{t+1}) and the negatives g(o_i) -> eq. 18
-   (:func:`sb3_epr.epr.policies.representation_loss`);
-2. entropy coefficient, as SAC;
-3. critic: phi = phi(f~(x_t, a_t)) (eq. 9) from the online f ("joint", ``critic_trains_encoder=True``) or from the
-   target copy of f with gradients stopped; TD target
-   ``y = r + beta * b(x_t, a_t) + gamma (1 - done) (min_j Q'_j(phi'(x_{t+1}, a')) - alpha_ent log pi(a' | x_{t+1}))``
-   with a' ~ pi(. | x_{t+1}), phi' from the target f and Q' the target heads; b is the elliptical bonus when a
-   bonus is attached (beta = 0 otherwise). That is the UCB of ``learn()``. The LCB of ``learn_offline()`` plans
-   with the pessimistic Q^ = Q - beta b(x, a) at *every* action (PEVI's form of "r - beta b", Jin et al. 2021):
-   ``y = r + gamma (1 - done) (min_j Q'_j(phi') - beta b(x_{t+1}, a') - alpha_ent log pi(a' | x_{t+1}))``;
-4. actor: ``alpha_ent log pi(a | x_t) - min_j Q_j(x_t, a)``, a ~ pi(. | x_t) (Algorithm 1, step 7); under the LCB
-   ``- min_j Q_j(x_t, a) + beta b(x_t, a)``, so the actor is pushed away from actions the data do not cover;
-5. Polyak updates of the critic heads (``tau``) and of f (``model_tau``).
+1. :meth:`EPR.representation_loss`: f~ = f(x_t, a_t)/||f|| from the online f, g(o_{t+1}) and the negatives
+   g(o_i) -> eq. 18 (:func:`sb3_epr.epr.policies.representation_loss`);
+2. :meth:`EPR.entropy_step`: SAC's entropy coefficient alpha_ent;
+3. :meth:`EPR.td_target`: ``y = r + gamma (1 - done) (min_j Q'_j(phi'(x_{t+1}, a')) - alpha_ent log pi(a' | x_{t+1}))``
+   (:func:`soft_td_target`), a' ~ pi(. | x_{t+1}), phi' from the target f, Q' the target heads. The bonus mode
+   changes it: ``learn()`` is optimistic (UCB, the reward is r + beta b(x_t, a_t)), ``learn_offline()`` pessimistic
+   (LCB in PEVI's form, Jin et al. 2021: Q^ = Q - beta b(x, a) at every action read, here ``min_j Q'_j - beta b``);
+4. :func:`soft_q_loss` on phi(f~(x_t, a_t)) (the online f, "joint", ``critic_trains_encoder=True``; or the
+   target f with gradients stopped), then :meth:`EPR.representation_and_critic_step` on eq. 18 + the TD loss;
+5. :meth:`EPR.actor_loss`: ``alpha_ent log pi(a | x_t) - Q^(x_t, a)`` (:func:`soft_actor_loss`), a ~ pi(. | x_t),
+   Q^ = min_j Q_j, minus beta b(x_t, a) under the LCB, then :meth:`EPR.actor_step`;
+6. :meth:`EPR.polyak_updates` of the critic heads (``tau``) and of f (``model_tau``).
 """
 
 import io
 import json
 import pathlib
 import zipfile
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
 
@@ -40,8 +39,8 @@ from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_epr.common.bonus import OptimismBonusCallback, check_bonus_arguments, find_bonus_callback
-from sb3_epr.common.buffers import DictHistoryReplayBuffer, HistoryReplayBuffer
+from sb3_epr.common.bonus import BONUS_DEFAULTS, BonusMode, BonusSettings, ConfidenceBonusCallback, EllipticalBonus
+from sb3_epr.common.buffers import DictHistoryReplayBuffer, HistoryReplayBuffer, HistoryReplayBufferSamples
 from sb3_epr.common.history import HistoryState, HistoryWindow
 from sb3_epr.epr.policies import (
     CnnPolicy,
@@ -51,8 +50,100 @@ from sb3_epr.epr.policies import (
     RandomFeatureCritic,
     representation_loss,
 )
+from sb3_epr.epr.offline import check_buffer_fits, load_offline_buffer
 
 SelfEPR = TypeVar("SelfEPR", bound="EPR")
+
+
+def soft_td_target(
+    rewards: th.Tensor,
+    dones: th.Tensor,
+    next_q: th.Tensor,
+    next_log_prob: th.Tensor,
+    ent_coef: th.Tensor,
+    gamma: float,
+) -> th.Tensor:
+    """
+    SAC's soft TD target ``y = r + gamma (1 - done) (Q'(x', a') - alpha_ent log pi(a' | x'))``.
+
+    :param rewards: r (with the UCB bonus already added), ``(B, 1)``
+    :param dones: 1 where the episode terminated, ``(B, 1)``
+    :param next_q: min_j Q'_j(x', a') (minus beta b(x', a') under the LCB), ``(B, 1)``
+    :param next_log_prob: log pi(a' | x'), ``(B, 1)``
+    :param ent_coef: alpha_ent
+    :param gamma: the discount factor
+    :return: y, ``(B, 1)``
+    """
+    for name, value in (("rewards", rewards), ("dones", dones), ("next_q", next_q), ("next_log_prob", next_log_prob)):
+        if value.dim() != 2 or value.shape[1] != 1 or value.shape[0] != rewards.shape[0]:
+            raise ValueError(f"{name} must have shape (B, 1) = ({rewards.shape[0]}, 1), got {tuple(value.shape)}")
+    return rewards + (1 - dones) * gamma * (next_q - ent_coef * next_log_prob)
+
+
+def soft_q_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
+    """
+    The critic loss of SAC summed over the heads: ``1/2 sum_j mean_b (Q_j(x_b, a_b) - y_b)^2``.
+
+    :param current_q: Q_j of every head, ``(B, n_critics)``
+    :param target_q: y, ``(B, 1)``
+    """
+    if current_q.dim() != 2 or target_q.shape != (current_q.shape[0], 1):
+        raise ValueError(f"current_q must be (B, n_critics) and target_q (B, 1), got {tuple(current_q.shape)}, "
+                         f"{tuple(target_q.shape)}")
+    return 0.5 * F.mse_loss(current_q, target_q.expand_as(current_q), reduction="none").mean(0).sum()
+
+
+def soft_actor_loss(log_prob: th.Tensor, q_pi: th.Tensor, ent_coef: th.Tensor) -> th.Tensor:
+    """
+    SAC's actor loss ``mean(alpha_ent log pi(a | x) - Q^(x, a))``, a ~ pi(. | x).
+
+    :param log_prob: log pi(a | x), ``(B, 1)``
+    :param q_pi: Q^(x, a), ``(B, 1)``
+    :param ent_coef: alpha_ent
+    """
+    if log_prob.shape != q_pi.shape or log_prob.dim() != 2 or log_prob.shape[1] != 1:
+        raise ValueError(f"log_prob and q_pi must both be (B, 1), got {tuple(log_prob.shape)}, {tuple(q_pi.shape)}")
+    return (ent_coef * log_prob - q_pi).mean()
+
+
+class _TrainLogs:
+    """The values one train() call logs, kept as tensors and read once at its end (no host sync per step)."""
+
+    names: ClassVar[tuple[str, ...]] = ("representation_loss", "critic_loss", "actor_loss", "ent_coef", "ent_coef_loss")
+
+    def __init__(self) -> None:
+        self.values: dict[str, list[th.Tensor]] = {name: [] for name in self.names}
+        self.bonuses: list[th.Tensor] = []
+
+    def add(self, name: str, value: th.Tensor) -> None:
+        self.values[name].append(value)
+
+    def add_bonus(self, bonus: th.Tensor) -> None:
+        self.bonuses.append(bonus.detach().reshape(-1))
+
+    def record(self, logger: Any) -> None:
+        for name, values in self.values.items():
+            if values:
+                logger.record(f"train/{name}", th.stack(values).mean().item())
+        if self.bonuses:
+            bonuses = th.cat(self.bonuses)
+            logger.record("train/bonus_mean", bonuses.mean().item())
+            logger.record("train/bonus_max", bonuses.max().item())
+
+
+class _Identity:
+    """A dataset object remembered by identity (learn_offline() reuses its buffer when it is passed again)."""
+
+    def __init__(self, obj: Any):
+        self.obj = obj
+
+
+def _same_source(dataset: Any, source: Any) -> bool:
+    if isinstance(source, _Identity):
+        return source.obj is dataset
+    if isinstance(dataset, str | pathlib.Path):
+        return pathlib.Path(dataset).resolve() == pathlib.Path(source).resolve()
+    return False
 
 
 @contextmanager
@@ -215,16 +306,17 @@ class EPR(OffPolicyAlgorithm):
         representation_updates: int = 1,
         random_action_prob: float = 0.0,
         critic_trains_encoder: bool = True,
-        bonus_coef: float = 0.0,
-        bonus_ridge: float = 1.0,
-        bonus_refresh_interval: int = 1000,
-        bonus_sigma_mode: str = "rebuild",
-        bonus_decay: float = 0.999,
-        bonus_rebuild_samples: int = 10_000,
+        bonus_coef: float = BONUS_DEFAULTS.coef,
+        bonus_ridge: float = BONUS_DEFAULTS.ridge,
+        bonus_refresh_interval: int = BONUS_DEFAULTS.refresh_interval,
+        bonus_sigma_mode: str = BONUS_DEFAULTS.sigma_mode,
+        bonus_decay: float = BONUS_DEFAULTS.decay,
+        bonus_rebuild_samples: int = BONUS_DEFAULTS.rebuild_samples,
         bonus_schedule: str = "constant",
     ):
-        check_bonus_arguments(
-            bonus_ridge, bonus_coef, bonus_refresh_interval, bonus_sigma_mode, bonus_decay, bonus_rebuild_samples,
+        # Checks every bonus argument before anything is built
+        BonusSettings(
+            bonus_coef, bonus_ridge, bonus_refresh_interval, bonus_sigma_mode, bonus_decay, bonus_rebuild_samples,
             bonus_schedule,
         )
         self._check_arguments(
@@ -287,11 +379,13 @@ class EPR(OffPolicyAlgorithm):
         self.critic_trains_encoder = bool(critic_trains_encoder)
         # The rolling per-env window used while collecting (rebuilt at each learn(), not saved)
         self._rollout_window: HistoryWindow | None = None
-        # Reward bonus b(x, a) and its coefficient beta, set by OptimismBonusCallback (None: no bonus)
-        self.reward_bonus: Callable[[th.Tensor], th.Tensor] | None = None
-        # Under the LCB (offline), the differentiable b(x, a) subtracted from Q at the target's and the actor's actions
-        self.value_penalty: Callable[[th.Tensor], th.Tensor] | None = None
-        self.bonus_coef_value = 0.0
+        # The bonus: Sigma (saved with the model), beta and the mode that gives its sign (see common.bonus)
+        self._elliptical_bonus: EllipticalBonus | None = None
+        self._has_elliptical_bonus = float(bonus_coef) != 0.0
+        self._bonus_mode: BonusMode = "none"
+        self._bonus_attached = False
+        self._bonus_beta = 0.0
+        self._offline_source: Any = None  # the dataset that learn_offline() loaded into the replay buffer
         self.bonus_coef = float(bonus_coef)
         self.bonus_ridge = float(bonus_ridge)
         self.bonus_refresh_interval = int(bonus_refresh_interval)
@@ -299,7 +393,6 @@ class EPR(OffPolicyAlgorithm):
         self.bonus_decay = float(bonus_decay)
         self.bonus_rebuild_samples = int(bonus_rebuild_samples)
         self.bonus_schedule = bonus_schedule
-        self._offline = False  # True while learn_offline() runs: the bonus is subtracted
 
         if _init_setup_model:
             self._setup_model()
@@ -360,6 +453,9 @@ class EPR(OffPolicyAlgorithm):
         }
         super()._setup_model()
         self._create_aliases()
+        if getattr(self, "_has_elliptical_bonus", False):
+            # Sigma = lambda_b I until a ConfidenceBonusCallback builds it (or load() fills in the saved one)
+            self._elliptical_bonus = EllipticalBonus(self.n_random_features, self.bonus_ridge, device=self.device)
         self.model_lr_schedule = FloatSchedule(self.model_learning_rate)
         if self.target_entropy == "auto":
             self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr,arg-type]
@@ -458,23 +554,79 @@ class EPR(OffPolicyAlgorithm):
         """
         return self.policy.predict(observation, state, episode_start, deterministic)
 
-    # ------------------------------------------------------------------ learning
-    def _representation_step(self) -> th.Tensor:
-        """One extra update of f and g on eq. 18 with a fresh batch."""
-        data = self.replay_buffer.sample(self.batch_size, env=self._vec_normalize_env)
-        history = self.policy.history_features(data.observations, data.history_actions, data.history_mask)
-        loss = self._representation_loss(history, data.actions, data.next_observations)
-        self.policy.model_optimizer.zero_grad()
-        loss.backward()
-        self.policy.model_optimizer.step()
-        return loss.detach()
+    # ------------------------------------------------------------------ learning: Algorithm 1, steps 4-7
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        """``gradient_steps`` gradient steps of Algorithm 1 (steps 4-7), each on a fresh batch of windows."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rates()
+        mode, beta = self.active_bonus_mode, self._bonus_beta
+        logs = _TrainLogs()
+        for gradient_step in range(gradient_steps):
+            for _ in range(self.representation_updates - 1):  # extra (f, g) updates on eq. 18
+                logs.add("representation_loss", self.representation_step(self.sample_batch(self.batch_size)))
+            data = self.sample_batch(batch_size)
+            history, next_history = self.encode_windows(data)
+            # 4. representation: f~(x_t, a_t) from the online f, eq. 18 (f~ is also the critic's in the joint form)
+            f_normalized = self.policy.embed_history(history, data.actions)
+            representation_loss = self.representation_loss(f_normalized, data.next_observations)
+            actions_pi, log_prob = self.actor.action_log_prob(self.policy.actor_input(history))
+            log_prob = log_prob.reshape(-1, 1)
+            ent_coef = self.entropy_step(log_prob, logs)
+            # 5-6. critic on phi with the TD target of the mode (no bonus, UCB or LCB)
+            with th.no_grad():
+                phi_target = self.policy.phi_of(history, data.actions, target=True) if self._reads_target_phi(mode) else None
+            target_q = self.td_target(data, next_history, ent_coef, phi_target, mode, beta, logs)
+            phi = self.policy.phi(f_normalized) if self.critic_trains_encoder else phi_target
+            assert phi is not None
+            critic_loss = soft_q_loss(self.critic(phi), target_q)
+            self.representation_and_critic_step(representation_loss + critic_loss)
+            # 7. soft actor-critic on the learned Q (Q^ = Q - beta b under the LCB)
+            actor_loss = self.actor_loss(history, actions_pi, log_prob, ent_coef, mode, beta)
+            self.actor_step(actor_loss)
+            self.polyak_updates(gradient_step)
+            logs.add("representation_loss", representation_loss.detach())
+            logs.add("critic_loss", critic_loss.detach())
+            logs.add("actor_loss", actor_loss.detach())
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        logs.record(self.logger)
 
-    def _representation_loss(
-        self, history: th.Tensor, actions: th.Tensor, next_observations: Any, f_normalized: th.Tensor | None = None
-    ) -> th.Tensor:
-        """Eq. 18 on a batch: positives g(o_{t+1}); negatives the batch's o_{t+1} plus extra buffer samples."""
-        if f_normalized is None:
-            f_normalized = self.policy.embed_history(history, actions)
+    def _update_learning_rates(self) -> None:
+        optimizers: list[th.optim.Optimizer] = [self.actor.optimizer, self.policy.critic_optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        self._update_learning_rate(optimizers)
+        model_lr = self.model_lr_schedule(self._current_progress_remaining)
+        update_learning_rate(self.policy.model_optimizer, model_lr)
+        self.logger.record("train/model_learning_rate", model_lr)
+
+    def _reads_target_phi(self, mode: BonusMode) -> bool:
+        """phi(x_t, a_t) from the target f feeds the bonus (any mode but "none") and the detached critic."""
+        return mode != "none" or not self.critic_trains_encoder
+
+    def sample_batch(self, batch_size: int) -> HistoryReplayBufferSamples:
+        """A batch of windows from the replay buffer (normalised like the env, if it is a VecNormalize)."""
+        return self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+
+    def encode_windows(self, data: HistoryReplayBufferSamples) -> tuple[th.Tensor, th.Tensor]:
+        """The window features of x_t and (without gradient) of x_{t+1}; new gSDE noise when ``use_sde``."""
+        if self.use_sde:
+            self.actor.reset_noise()
+        history = self.policy.history_features(data.observations, data.history_actions, data.history_mask)
+        with th.no_grad():
+            next_history = self.policy.history_features(
+                data.next_observations, data.next_history_actions, data.next_history_mask
+            )
+        return history, next_history
+
+    def representation_loss(self, f_normalized: th.Tensor, next_observations: Any) -> th.Tensor:
+        """
+        Eq. 18 on a batch: the positive g(o_{t+1}) of each row; the negatives the batch's o_{t+1} and
+        ``n_extra_negatives`` observations o_i ~ p(o) from the buffer.
+
+        :param f_normalized: f~(x_t, a_t), ``(B, d)``
+        :param next_observations: the windows x_{t+1} (their last step is o_{t+1})
+        """
         if isinstance(next_observations, dict):
             next_obs: Any = {key: value[:, -1] for key, value in next_observations.items()}
         else:
@@ -486,142 +638,294 @@ class EPR(OffPolicyAlgorithm):
             g_negatives = th.cat([g_positive, self.policy.embed_observation(extra)], dim=0)
         return representation_loss(f_normalized, g_positive, g_negatives, self.energy_lambda, self.normalization_coef)
 
-    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        self.policy.set_training_mode(True)
-        optimizers: list[th.optim.Optimizer] = [self.actor.optimizer, self.policy.critic_optimizer]
-        if self.ent_coef_optimizer is not None:
-            optimizers.append(self.ent_coef_optimizer)
-        self._update_learning_rate(optimizers)
-        update_learning_rate(self.policy.model_optimizer, self.model_lr_schedule(self._current_progress_remaining))
-        self.logger.record("train/model_learning_rate", self.model_lr_schedule(self._current_progress_remaining))
+    def representation_step(self, data: HistoryReplayBufferSamples) -> th.Tensor:
+        """One extra update of f and g on eq. 18 alone (``representation_updates > 1``)."""
+        history = self.policy.history_features(data.observations, data.history_actions, data.history_mask)
+        loss = self.representation_loss(self.policy.embed_history(history, data.actions), data.next_observations)
+        self.policy.model_optimizer.zero_grad()
+        loss.backward()
+        self.policy.model_optimizer.step()
+        return loss.detach()
 
-        policy = self.policy
-        model_modules = (policy.history_encoder, policy.observation_encoder, policy.features_extractor)
-        logs: dict[str, list[th.Tensor]] = {key: [] for key in ("rep", "critic", "actor", "ent_coef", "ent_coef_loss")}
-        bonus_logs: list[th.Tensor] = []
+    def entropy_step(self, log_prob: th.Tensor, logs: "_TrainLogs") -> th.Tensor:
+        """SAC's entropy coefficient alpha_ent: one step on -log(alpha) (log pi + target entropy) when learned."""
+        if self.ent_coef_optimizer is None or self.log_ent_coef is None:
+            ent_coef = self.ent_coef_tensor
+        else:
+            ent_coef = th.exp(self.log_ent_coef.detach())
+            ent_coef_loss = -(self.log_ent_coef * (log_prob + float(self.target_entropy)).detach()).mean()
+            logs.add("ent_coef_loss", ent_coef_loss.detach())
+            self.ent_coef_optimizer.zero_grad()
+            ent_coef_loss.backward()
+            self.ent_coef_optimizer.step()
+        logs.add("ent_coef", ent_coef.detach().reshape(()))
+        return ent_coef
 
-        for gradient_step in range(gradient_steps):
-            for _ in range(self.representation_updates - 1):
-                logs["rep"].append(self._representation_step())
+    @th.no_grad()
+    def td_target(
+        self,
+        data: HistoryReplayBufferSamples,
+        next_history: th.Tensor,
+        ent_coef: th.Tensor,
+        phi_target: th.Tensor | None,
+        mode: BonusMode,
+        beta: float,
+        logs: "_TrainLogs | None" = None,
+    ) -> th.Tensor:
+        """
+        The TD target y, ``(B, 1)``, from the target f and the target heads, a' ~ pi(. | x_{t+1}):
 
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[arg-type]
-            if self.use_sde:
-                self.actor.reset_noise()
-            history = policy.history_features(data.observations, data.history_actions, data.history_mask)
-            with th.no_grad():
-                next_history = policy.history_features(
-                    data.next_observations, data.next_history_actions, data.next_history_mask
-                )
+        - ``"none"``: ``y = r + gamma (1 - done) (min_j Q'_j(phi'(x', a')) - alpha_ent log pi(a' | x'))``;
+        - ``"optimistic"`` (UCB, ``learn()``): the reward is ``r + beta b(x_t, a_t)``;
+        - ``"pessimistic"`` (LCB, ``learn_offline()``): the target plans with Q^ = Q - beta b at the next action,
+          ``min_j Q'_j - beta b(x', a')`` (PEVI's form of ``r - beta b``).
 
-            # 1. Representation, eq. 18 (f~ is reused by the critic in the joint setting)
-            f_normalized = policy.embed_history(history, data.actions)
-            rep_loss = self._representation_loss(history, data.actions, data.next_observations, f_normalized)
-
-            # 2. Entropy coefficient, as in SAC
-            actions_pi, log_prob = self.actor.action_log_prob(policy.actor_input(history))
-            log_prob = log_prob.reshape(-1, 1)
-            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-                ent_coef = th.exp(self.log_ent_coef.detach())
-                target_entropy = float(self.target_entropy)
-                ent_coef_loss = -(self.log_ent_coef * (log_prob + target_entropy).detach()).mean()
-                logs["ent_coef_loss"].append(ent_coef_loss.detach())
-                self.ent_coef_optimizer.zero_grad()
-                ent_coef_loss.backward()
-                self.ent_coef_optimizer.step()
+        :param data: the batch
+        :param next_history: the window features of x_{t+1}
+        :param ent_coef: alpha_ent
+        :param phi_target: phi(x_t, a_t) from the target f (needed by the bonus modes)
+        :param mode: the bonus mode
+        :param beta: beta >= 0
+        :param logs: where to log the bonus of the batch
+        """
+        next_actions, next_log_prob = self.actor.action_log_prob(self.policy.actor_input(next_history))
+        phi_next = self.policy.phi_of(next_history, next_actions, target=True)
+        next_q = self.critic_target(phi_next).min(dim=1, keepdim=True).values
+        rewards = data.rewards
+        if mode != "none":
+            bonus = self.elliptical_bonus
+            if bonus is None or phi_target is None:
+                raise RuntimeError(f"The {mode} TD target needs the elliptical bonus and phi(x_t, a_t)")
+            bonus.observe(phi_target)  # "decay" mode: Sigma also accumulates the replayed batch
+            bonus_t = bonus(phi_target).reshape(-1, 1)  # b(x_t, a_t)
+            if logs is not None:
+                logs.add_bonus(bonus_t)
+            if mode == "optimistic":
+                rewards = rewards + beta * bonus_t
             else:
-                ent_coef = self.ent_coef_tensor
-            logs["ent_coef"].append(ent_coef.detach().reshape(()))
+                next_q = next_q - beta * bonus(phi_next).reshape(-1, 1)
+        return soft_td_target(rewards, data.dones, next_q, next_log_prob.reshape(-1, 1), ent_coef, self.gamma)
 
-            # 3. Critic on phi, TD target from the target f and the target heads
-            use_bonus = self.reward_bonus is not None and self.bonus_coef_value != 0.0
-            lcb = use_bonus and self.value_penalty is not None
-            with th.no_grad():
-                # phi(x_t, a_t) from the target f: read by the bonus and, when detached, by the critic
-                phi_target = (
-                    policy.phi(policy.embed_history(history, data.actions, target=True))
-                    if use_bonus or not self.critic_trains_encoder
-                    else None
-                )
-                next_actions, next_log_prob = self.actor.action_log_prob(policy.actor_input(next_history))
-                phi_next = policy.phi(policy.embed_history(next_history, next_actions, target=True))
-                next_q = self.critic_target(phi_next).min(dim=1, keepdim=True).values
-                rewards = data.rewards
-                if use_bonus:
-                    assert self.reward_bonus is not None and phi_target is not None
-                    bonus = self.reward_bonus(phi_target)  # b(x_t, a_t); in "decay" mode it also feeds Sigma
-                    bonus_logs.append(bonus.detach())
-                    if lcb:  # LCB: Q^ = Q - beta b at the next action
-                        assert self.value_penalty is not None
-                        next_q = next_q + self.bonus_coef_value * self.value_penalty(phi_next).reshape(-1, 1)
-                    else:  # UCB: r + beta b
-                        rewards = rewards + self.bonus_coef_value * bonus.reshape(-1, 1)
-                next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
-                target_q = rewards + (1 - data.dones) * self.gamma * next_q
+    def representation_and_critic_step(self, loss: th.Tensor) -> None:
+        """One step of f, g (and the shared features extractor) and the critic heads on eq. 18 + the TD loss."""
+        self.policy.model_optimizer.zero_grad()
+        self.policy.critic_optimizer.zero_grad()
+        loss.backward()
+        self.policy.model_optimizer.step()
+        self.policy.critic_optimizer.step()
 
-            phi = policy.phi(f_normalized) if self.critic_trains_encoder else phi_target
-            assert phi is not None
-            current_q = self.critic(phi)
-            critic_loss = 0.5 * F.mse_loss(current_q, target_q.expand_as(current_q), reduction="none").mean(0).sum()
-            logs["critic"].append(critic_loss.detach())
-            logs["rep"].append(rep_loss.detach())
+    def actor_loss(
+        self,
+        history: th.Tensor,
+        actions_pi: th.Tensor,
+        log_prob: th.Tensor,
+        ent_coef: th.Tensor,
+        mode: BonusMode,
+        beta: float,
+    ) -> th.Tensor:
+        """
+        ``mean(alpha_ent log pi(a | x_t) - Q^(x_t, a))``, a ~ pi(. | x_t), with the encoders and the critic frozen:
+        Q^ = min_j Q_j, and under the LCB Q^ = min_j Q_j - beta b(x_t, a), b differentiable in a (target f, as
+        Sigma), which pushes the actor away from actions the data do not cover.
 
-            policy.model_optimizer.zero_grad()
-            policy.critic_optimizer.zero_grad()
-            (rep_loss + critic_loss).backward()
-            policy.model_optimizer.step()
-            policy.critic_optimizer.step()
+        :param history: the window features of x_t
+        :param actions_pi: a ~ pi(. | x_t), with the actor's graph
+        :param log_prob: log pi(a | x_t), ``(B, 1)``
+        :param ent_coef: alpha_ent
+        :param mode: the bonus mode (only ``"pessimistic"`` changes the actor)
+        :param beta: beta >= 0
+        """
+        policy = self.policy
+        history = history.detach()
+        with _frozen(policy.history_encoder, policy.observation_encoder, policy.features_extractor, self.critic):
+            phi_pi = policy.phi_of(history, actions_pi, target=not self.critic_trains_encoder)
+            q_pi = self.critic(phi_pi).min(dim=1, keepdim=True).values
+            if mode == "pessimistic":
+                bonus = self.elliptical_bonus
+                assert bonus is not None, "the pessimistic actor needs the elliptical bonus"
+                phi_pi_target = policy.phi_of(history, actions_pi, target=True) if self.critic_trains_encoder else phi_pi
+                q_pi = q_pi - beta * bonus(phi_pi_target, differentiable=True).reshape(-1, 1)
+            return soft_actor_loss(log_prob, q_pi, ent_coef)
 
-            # 4. Actor (Algorithm 1, step 7): soft actor-critic on the learned Q
-            with _frozen(*model_modules, self.critic):
-                phi_pi = policy.phi(
-                    policy.embed_history(history.detach(), actions_pi, target=not self.critic_trains_encoder)
-                )
-                q_pi = self.critic(phi_pi).min(dim=1, keepdim=True).values
-                if lcb:  # the actor maximises Q^ = Q - beta b(x_t, a), b differentiable in a (target f, as Sigma)
-                    assert self.value_penalty is not None
-                    phi_pi_target = (
-                        policy.phi(policy.embed_history(history.detach(), actions_pi, target=True))
-                        if self.critic_trains_encoder
-                        else phi_pi
-                    )
-                    q_pi = q_pi + self.bonus_coef_value * self.value_penalty(phi_pi_target).reshape(-1, 1)
-                actor_loss = (ent_coef * log_prob - q_pi).mean()
-            logs["actor"].append(actor_loss.detach())
-            self.actor.optimizer.zero_grad()
-            actor_loss.backward()
-            self.actor.optimizer.step()
+    def actor_step(self, loss: th.Tensor) -> None:
+        """One step of the actor."""
+        self.actor.optimizer.zero_grad()
+        loss.backward()
+        self.actor.optimizer.step()
 
-            # 5. Polyak updates
-            if gradient_step % self.target_update_interval == 0:
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-            polyak_update(policy.history_encoder.parameters(), policy.history_encoder_target.parameters(), self.model_tau)
+    def polyak_updates(self, gradient_step: int) -> None:
+        """Target heads <- tau (every ``target_update_interval`` steps), target f <- ``model_tau``."""
+        if gradient_step % self.target_update_interval == 0:
+            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+        policy = self.policy
+        polyak_update(policy.history_encoder.parameters(), policy.history_encoder_target.parameters(), self.model_tau)
 
-        self._n_updates += gradient_steps
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        names = {
-            "rep": "train/representation_loss",
-            "critic": "train/critic_loss",
-            "actor": "train/actor_loss",
-            "ent_coef": "train/ent_coef",
-            "ent_coef_loss": "train/ent_coef_loss",
-        }
-        for key, values in logs.items():
-            if values:
-                self.logger.record(names[key], th.stack(values).mean().item())
-        if bonus_logs:
-            bonuses = th.cat([b.reshape(-1) for b in bonus_logs])
-            self.logger.record("train/bonus_mean", bonuses.mean().item())
-            self.logger.record("train/bonus_max", bonuses.max().item())
+    def ood_penalty_step(self) -> th.Tensor:
+        """
+        The LCB where the critic is queried off the data (``learn_offline(..., ood_penalty=True)``): Q(x_t, a) is
+        regressed toward ``min_j Q'_j(x_t, a) - beta b(x_t, a)`` for a ~ pi(x_t) and a ~ U(-1, 1), as PBRL's
+        out-of-distribution target, updating the critic heads only.
+        """
+        bonus, policy = self.elliptical_bonus, self.policy
+        if bonus is None:
+            raise RuntimeError("ood_penalty_step() needs the elliptical bonus (bonus_coef > 0)")
+        data = self.sample_batch(self.batch_size)
+        with th.no_grad():
+            history = policy.history_features(data.observations, data.history_actions, data.history_mask)
+            actions_pi, _ = self.actor.action_log_prob(policy.actor_input(history))
+            uniform = th.rand_like(actions_pi) * 2 - 1
+            histories, actions = th.cat([history, history]), th.cat([actions_pi, uniform])
+            phi_target = policy.phi_of(histories, actions, target=True)
+            next_q = policy.critic_target(phi_target).min(dim=1, keepdim=True).values
+            target_q = next_q - self._bonus_beta * bonus(phi_target).reshape(-1, 1)
+            phi = policy.phi_of(histories, actions) if self.critic_trains_encoder else phi_target
+        loss = soft_q_loss(self.critic(phi), target_q)
+        policy.critic_optimizer.zero_grad()
+        loss.backward()
+        policy.critic_optimizer.step()
+        return loss.detach()
+
+    # ------------------------------------------------------------------ the bonus (BonusHost, see common.bonus)
+    @property
+    def bonus_settings(self) -> BonusSettings:
+        """The model's bonus settings (its ``bonus_*`` arguments)."""
+        return BonusSettings(
+            coef=self.bonus_coef,
+            ridge=self.bonus_ridge,
+            refresh_interval=self.bonus_refresh_interval,
+            sigma_mode=self.bonus_sigma_mode,
+            decay=self.bonus_decay,
+            rebuild_samples=self.bonus_rebuild_samples,
+            schedule=self.bonus_schedule,
+        )
+
+    @property
+    def bonus_mode(self) -> BonusMode:
+        """``"optimistic"`` inside ``learn()``, ``"pessimistic"`` inside ``learn_offline()``, ``"none"`` otherwise."""
+        return self._bonus_mode
+
+    @property
+    def active_bonus_mode(self) -> BonusMode:
+        """The mode that train() applies: ``"none"`` unless a bonus with beta != 0 drives this run."""
+        if not self._bonus_attached or self._elliptical_bonus is None or self._bonus_beta == 0.0:
+            return "none"
+        return self._bonus_mode
+
+    @property
+    def num_updates(self) -> int:
+        """Gradient updates done so far."""
+        return self._n_updates
+
+    @property
+    def progress_remaining(self) -> float:
+        """From 1 at the start of a run to 0 at its end."""
+        return self._current_progress_remaining
+
+    @property
+    def updates_begun(self) -> bool:
+        """Whether gradient updates run from now on (after the random warm-up online, at once offline)."""
+        return self._bonus_mode == "pessimistic" or self.num_timesteps > self.learning_starts
+
+    @property
+    def elliptical_bonus(self) -> EllipticalBonus | None:
+        """Sigma and the bonus b it defines (saved with the model), or None."""
+        return self._elliptical_bonus
+
+    @property
+    def bonus_beta(self) -> float:
+        """beta >= 0 of the current run."""
+        return self._bonus_beta
+
+    def attach_bonus(self, bonus: EllipticalBonus | None, beta: float) -> None:
+        """Install Sigma (None: no bonus) and beta for this run (a :class:`ConfidenceBonusCallback` calls it)."""
+        if bonus is not None and bonus.n_features != self.n_random_features:
+            raise ValueError(f"The bonus has {bonus.n_features} features, the model's phi {self.n_random_features}")
+        if bonus is not None:  # None (beta = 0) leaves a Sigma the model has in place, unused
+            self._elliptical_bonus = bonus
+            self._has_elliptical_bonus = True
+        self._bonus_attached = True
+        self.set_bonus_beta(beta)
+
+    def set_bonus_beta(self, beta: float) -> None:
+        """beta >= 0 from now on (the mode gives its sign)."""
+        if not np.isfinite(beta) or beta < 0:
+            raise ValueError(f"beta must be a finite number >= 0, got {beta!r}")
+        self._bonus_beta = float(beta)
+
+    @property
+    def bonus_attached(self) -> bool:
+        """Whether a ConfidenceBonusCallback drives the bonus in this run."""
+        return self._bonus_attached
+
+    @th.no_grad()
+    def bonus_features_of_buffer(self, max_samples: int) -> tuple[list[th.Tensor], float]:
+        """
+        phi(x_i, a_i) from the target f (as the TD target reads it) of the stored transitions, for Sigma.
+
+        :param max_samples: M: every transition when there are at most M, otherwise M drawn uniformly
+        :return: the chunks of phi, and the weight N / M of each row (1.0 when all are read)
+        """
+        chunks, weight = self.replay_buffer.stored_transitions(max_samples, env=self._vec_normalize_env)
+        was_training = self.policy.training
+        self.policy.set_training_mode(False)
+        policy = self.policy
+        features = [
+            policy.phi_of(policy.history_features(s.observations, s.history_actions, s.history_mask), s.actions, target=True)
+            for s in chunks
+        ]
+        self.policy.set_training_mode(was_training)
+        return features, weight
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        """SB3's, plus an OptimismBonusCallback when ``bonus_coef != 0`` and the user passed none."""
-        if getattr(self, "bonus_coef", 0.0) != 0.0 and find_bonus_callback(callback) is None:
-            bonus_callback = OptimismBonusCallback()
+        """SB3's, plus a ConfidenceBonusCallback when ``bonus_coef != 0`` (it steps aside if you passed one)."""
+        self._bonus_attached = False
+        self._bonus_beta = 0.0
+        if self.bonus_coef != 0.0:
+            automatic = ConfidenceBonusCallback(fallback=True)
             if callback is None:
-                callback = bonus_callback
+                callback = automatic
+            elif isinstance(callback, list):
+                callback = [*callback, automatic]
             else:
-                callback = [*callback, bonus_callback] if isinstance(callback, list) else [callback, bonus_callback]  # type: ignore[list-item]
+                callback = [callback, automatic]  # type: ignore[list-item]
         return super()._init_callback(callback, progress_bar)
+
+    # ------------------------------------------------------------------ running
+    def learn(
+        self: SelfEPR,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "EPR",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfEPR:
+        """SB3's ``learn``; the bonus, if any, is optimistic (UCB: r + beta b)."""
+        self._bonus_mode = "optimistic"
+        self._offline_source = None  # the buffer now also holds collected transitions
+        try:
+            return super().learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+        finally:
+            self._bonus_mode = "none"
+
+    def load_offline_dataset(self, dataset: Any) -> HistoryReplayBuffer:
+        """
+        Read and check an offline dataset and store it, vectorised, in a new history buffer of the model's kind
+        (the model itself is not changed). ``learn_offline`` accepts the result.
+
+        :param dataset: a Minari dataset (object or local id), the path of a buffer saved with
+            ``save_replay_buffer``, or a dict / ``.npz`` path of arrays (Minari's layout, or D4RL's:
+            ``observations``, ``actions``, ``rewards``, ``terminals``, ``timeouts``); see :mod:`sb3_epr.epr.offline`
+        :return: the filled buffer
+        """
+        return load_offline_buffer(dataset, self)
 
     def learn_offline(
         self: SelfEPR,
@@ -633,57 +937,88 @@ class EPR(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
         ood_penalty: bool = False,
+        replace_buffer: bool = False,
     ) -> SelfEPR:
         """
         Train on a fixed dataset with the bonus subtracted (LCB, paper §3.1); the env is never stepped (only an
-        EvalCallback you pass steps its own eval env). The replay buffer is replaced by the dataset.
+        EvalCallback you pass steps its own eval env).
 
-        :param dataset: a Minari dataset (object or local id), the path of a buffer saved with
-            ``save_replay_buffer``, or a dict / .npz path of observations, actions, rewards, terminations,
-            truncations (see :mod:`sb3_epr.epr.offline`); it is checked before any training
+        The dataset becomes the model's replay buffer. A replay buffer that already holds transitions (collected
+        by ``learn()`` or loaded) is never replaced silently: this raises a ``ValueError`` unless
+        ``replace_buffer=True`` (save it first with ``save_replay_buffer``). Calling ``learn_offline`` again with
+        the same dataset (the same object or path), or with ``model.replay_buffer``, continues training on the
+        stored buffer without reloading it.
+
+        :param dataset: a dataset (see :meth:`load_offline_dataset`), or a :class:`HistoryReplayBuffer` returned by
+            it (or ``model.replay_buffer``); it is checked before any training
         :param gradient_steps: number of gradient updates (``num_timesteps`` counts them; callbacks run after each)
-        :param callback: callback(s) called after every update (e.g. EvalCallback; an OptimismBonusCallback of
+        :param callback: callback(s) called after every update (e.g. EvalCallback; a ConfidenceBonusCallback of
             yours replaces the automatic one)
         :param log_interval: dump the logs every this many updates
         :param tb_log_name: the name of the run for TensorBoard logging
         :param reset_num_timesteps: whether or not to reset the current timestep number (used in logging)
         :param progress_bar: Display a progress bar using tqdm and rich.
         :param ood_penalty: with ``bonus_coef > 0``, also regress the critic heads on the policy's and uniform
-            actions toward ``Q' - beta * b`` (PBRL's out-of-distribution target), on top of the LCB that train()
-            applies as Q^ = Q - beta b at every action it reads (see :meth:`train`); off by default
+            actions toward ``Q' - beta * b`` (see :meth:`ood_penalty_step`); off by default
+        :param replace_buffer: allow replacing a replay buffer that holds transitions
         :return: the trained model
         """
-        from sb3_epr.epr.offline import learn_offline
+        if isinstance(gradient_steps, bool) or int(gradient_steps) < 1:
+            raise ValueError(f"gradient_steps must be a positive integer, got {gradient_steps!r}")
+        self.replay_buffer = self._offline_buffer(dataset, replace_buffer)
+        self._bonus_mode = "pessimistic"
+        try:
+            total, callback = self._setup_learn(int(gradient_steps), callback, reset_num_timesteps, tb_log_name, progress_bar)
+            callback.on_training_start(locals(), globals())
+            while self.num_timesteps < total:
+                self.train(gradient_steps=1, batch_size=self.batch_size)
+                if ood_penalty and self.active_bonus_mode == "pessimistic":
+                    self.logger.record("train/ood_penalty_loss", self.ood_penalty_step().item())
+                self.num_timesteps += 1
+                self._update_current_progress_remaining(self.num_timesteps, total)
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    break
+                if log_interval > 0 and self.num_timesteps % log_interval == 0:
+                    self.logger.record("time/gradient_steps", self.num_timesteps)
+                    self.logger.dump(step=self.num_timesteps)
+            callback.on_training_end()
+        finally:
+            self._bonus_mode = "none"
+        return self
 
-        return learn_offline(
-            self, dataset, gradient_steps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar, ood_penalty
-        )  # type: ignore[return-value]
-
-    def learn(
-        self: SelfEPR,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 4,
-        tb_log_name: str = "EPR",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfEPR:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+    def _offline_buffer(self, dataset: Any, replace_buffer: bool) -> HistoryReplayBuffer:
+        """The buffer learn_offline() trains on: the given one, the current one (same dataset), or a new one."""
+        current = getattr(self, "replay_buffer", None)
+        if isinstance(dataset, HistoryReplayBuffer):
+            check_buffer_fits(dataset, self)
+            buffer = dataset
+        elif current is not None and self._offline_source is not None and _same_source(dataset, self._offline_source):
+            return current
+        else:
+            buffer = None
+        occupied = current is not None and current is not buffer and current.stored_size() > 0
+        if occupied and not replace_buffer:
+            assert current is not None
+            raise ValueError(
+                f"learn_offline() would replace the replay buffer, which holds {current.stored_size()} transitions "
+                "(collected by learn(), loaded, or another dataset). Save it with save_replay_buffer() and pass "
+                "replace_buffer=True, or pass model.replay_buffer to continue training on it."
+            )
+        if buffer is None:
+            buffer = self.load_offline_dataset(dataset)
+            self._offline_source = dataset if isinstance(dataset, str | pathlib.Path) else _Identity(dataset)
+        return buffer
 
     # ------------------------------------------------------------------ saving
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "actor", "critic", "critic_target", "_rollout_window", "reward_bonus",
-                "value_penalty"]
+        excluded = ["actor", "critic", "critic_target", "_rollout_window", "_elliptical_bonus", "_offline_source"]
+        return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "policy.critic_optimizer", "policy.model_optimizer"]
+        if self._elliptical_bonus is not None:
+            state_dicts.append("_elliptical_bonus")  # Sigma, its factor and its last refresh
         if self.ent_coef_optimizer is not None:
             saved_pytorch_variables = ["log_ent_coef"]
             state_dicts.append("ent_coef_optimizer")

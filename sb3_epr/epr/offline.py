@@ -9,30 +9,35 @@ Accepted datasets (:func:`load_offline_buffer`):
 * a dict, or the path of an ``.npz``, of arrays ``observations``, ``actions``, ``rewards``, ``terminations``,
   ``truncations`` (actions in the env's units). ``next_observations`` is optional: without it, ``observations``
   must follow Minari's layout, each episode's T steps being followed by its final observation (N + number of
-  episodes rows in all).
+  episodes rows in all);
+* D4RL's layout: ``observations`` with one row per transition, ``actions``, ``rewards``, ``terminals``,
+  ``timeouts`` and no ``next_observations``. The next observation is the next row. As D4RL's
+  ``qlearning_dataset`` does, a transition whose episode is cut there (``timeouts``, and the last row) has no
+  successor row and is dropped; a terminal transition is kept with ``done = 1`` (its next row, the next
+  episode's first observation, is what D4RL pairs it with). The number dropped is logged.
 
-Every transition goes through ``HistoryReplayBuffer.add`` in time order, with the episode boundaries of the data,
+The transitions go into the buffer in time order with one vectorised call
+(:meth:`~sb3_epr.common.buffers.HistoryReplayBuffer.add_transitions`), with the episode boundaries of the data,
 so the history windows (and their masks) are built exactly as online.
 """
 
+import logging
 import pathlib
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.save_util import load_from_pkl
-from stable_baselines3.common.type_aliases import MaybeCallback
-from torch.nn import functional as F
 
-from sb3_epr.common.bonus import find_bonus_callback
 from sb3_epr.common.buffers import HistoryReplayBuffer
 
 if TYPE_CHECKING:  # pragma: no cover
     from sb3_epr.epr.epr import EPR
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
+D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
+logger = logging.getLogger(__name__)
 Obs = np.ndarray | dict[str, np.ndarray]
 
 
@@ -88,11 +93,59 @@ def _check_space_match(dataset_space: spaces.Space | None, model_space: spaces.S
 
 
 # ---------------------------------------------------------------------- readers: everything to one layout
+def _from_d4rl(data: dict[str, Any]) -> dict[str, Any]:
+    """D4RL's layout (one observation row per transition, terminals, timeouts) to the next-row transitions."""
+    n_steps = len(np.asarray(data["actions"]))
+    observations = data["observations"]
+    if _n_rows(observations) != n_steps:
+        raise ValueError(
+            f"D4RL layout: observations must have one row per transition ({n_steps}), got {_n_rows(observations)}"
+        )
+    terminals = np.asarray(data["terminals"]).astype(bool).reshape(-1)
+    timeouts = np.asarray(data["timeouts"]).astype(bool).reshape(-1)
+    for name, value in (("terminals", terminals), ("timeouts", timeouts)):
+        if len(value) != n_steps:
+            raise ValueError(f"The dataset has {n_steps} actions but {len(value)} {name}")
+    # Kept: the rows that have a successor row in their episode, and the terminal ones (as qlearning_dataset)
+    keep = ~timeouts | terminals
+    keep[-1] = bool(terminals[-1])
+    index = np.flatnonzero(keep)
+    if keep[-1]:  # a terminal last row has no next row at all: it pairs with itself (done = 1, never bootstrapped)
+        next_index = np.minimum(index + 1, n_steps - 1)
+    else:
+        next_index = index + 1
+    n_dropped = n_steps - len(index)
+    if len(index) == 0:
+        raise ValueError("The D4RL dataset has no transition with a successor row")
+    terminations = terminals[index]
+    # An episode also ends where the next kept row is not the next row (a dropped time-out in between)
+    cut = np.concatenate([index[1:] != index[:-1] + 1, [True]]) & ~terminations
+    arrays = _from_arrays(
+        dict(
+            observations=_take(observations, index),
+            next_observations=_take(observations, next_index),
+            actions=np.asarray(data["actions"])[index],
+            rewards=np.asarray(data["rewards"]).reshape(-1)[index],
+            terminations=terminations,
+            truncations=cut,
+        )
+    )
+    arrays["n_dropped"] = n_dropped
+    logger.info("D4RL dataset: dropped %d of %d transitions without a successor row", n_dropped, n_steps)
+    return arrays
+
+
 def _from_arrays(data: dict[str, Any]) -> dict[str, Any]:
     """Check a dict of arrays; return obs, next_obs, actions (env units), rewards, terminations, truncations."""
+    is_d4rl = "next_observations" not in data and "terminations" not in data and all(k in data for k in D4RL_KEYS)
+    if is_d4rl:
+        return _from_d4rl(data)
     missing = [key for key in REQUIRED_KEYS if key not in data]
     if missing:
-        raise ValueError(f"The offline dataset is missing the key(s) {missing}; it needs {list(REQUIRED_KEYS)}")
+        raise ValueError(
+            f"The offline dataset is missing the key(s) {missing}; it needs {list(REQUIRED_KEYS)} "
+            f"(or D4RL's {list(D4RL_KEYS)})"
+        )
     actions = np.asarray(data["actions"], dtype=np.float32)
     n_steps = len(actions)
     if n_steps == 0:
@@ -146,6 +199,7 @@ def _from_arrays(data: dict[str, Any]) -> dict[str, Any]:
         truncations=truncations,
         scaled=False,
         spaces=(None, None),
+        n_dropped=0,
     )
 
 
@@ -314,80 +368,28 @@ def load_offline_buffer(dataset: Any, model: "EPR") -> HistoryReplayBuffer:
         history_length=model.history_length,
         **kwargs,
     )
-    obs, next_obs = arrays["observations"], arrays["next_observations"]
-    terminations, truncations = arrays["terminations"], arrays["truncations"]
-    rewards = arrays["rewards"].astype(np.float32)
     buffer.start_new_episodes()
-    for t in range(n_steps):
-        done = bool(terminations[t] or truncations[t])
-        infos = [{"TimeLimit.truncated": bool(truncations[t] and not terminations[t])}]
-        step = slice(t, t + 1)
-        buffer.add(_take(obs, step), _take(next_obs, step), scaled[step], rewards[step], np.array([done]), infos)
+    buffer.add_transitions(
+        arrays["observations"],
+        arrays["next_observations"],
+        scaled.reshape(n_steps, -1),
+        arrays["rewards"].astype(np.float32),
+        arrays["terminations"],
+        arrays["truncations"],
+    )
+    if arrays["n_dropped"] and model.verbose >= 1:
+        print(f"Offline dataset: dropped {arrays['n_dropped']} transitions without a successor row (D4RL layout)")
     return buffer
 
 
-def ood_penalty_step(model: "EPR", bonus: Any, beta: float) -> th.Tensor:
-    """
-    The LCB where the critic is queried off the data: Q(x_t, a) -> min_j Q'_j(x_t, a) - beta b(x_t, a) for a ~ pi(x_t)
-    and a ~ U(-1, 1) (as PBRL's out-of-distribution target), updating the critic heads only.
-
-    An optional extra (``learn_offline(..., ood_penalty=True)``): train() already plans with Q^ = Q - beta b at the
-    target's and the actor's actions; this term also pulls the critic heads themselves down off the data.
-    """
-    policy = model.policy
-    data = model.replay_buffer.sample(model.batch_size, env=model._vec_normalize_env)
-    with th.no_grad():
-        history = policy.history_features(data.observations, data.history_actions, data.history_mask)
-        actions_pi, _ = model.actor.action_log_prob(policy.actor_input(history))
-        uniform = th.rand_like(actions_pi) * 2 - 1
-        histories, actions = th.cat([history, history]), th.cat([actions_pi, uniform])
-        phi_target = policy.phi(policy.embed_history(histories, actions, target=True))
-        penalty = bonus(phi_target).reshape(-1, 1)
-        target_q = policy.critic_target(phi_target).min(dim=1, keepdim=True).values - beta * penalty
-        phi = policy.phi(policy.embed_history(histories, actions)) if model.critic_trains_encoder else phi_target
-    current_q = model.critic(phi)
-    loss = 0.5 * F.mse_loss(current_q, target_q.expand_as(current_q), reduction="none").mean(0).sum()
-    policy.critic_optimizer.zero_grad()
-    loss.backward()
-    policy.critic_optimizer.step()
-    return loss.detach()
-
-
-def learn_offline(
-    model: "EPR",
-    dataset: Any,
-    gradient_steps: int,
-    callback: MaybeCallback = None,
-    log_interval: int = 1000,
-    tb_log_name: str = "EPR_offline",
-    reset_num_timesteps: bool = True,
-    progress_bar: bool = False,
-    ood_penalty: bool = False,
-) -> "EPR":
-    """See :meth:`sb3_epr.EPR.learn_offline`."""
-    if isinstance(gradient_steps, bool) or int(gradient_steps) < 1:
-        raise ValueError(f"gradient_steps must be a positive integer, got {gradient_steps!r}")
-    buffer = load_offline_buffer(dataset, model)  # every check happens here, before any training
-    model.replay_buffer = buffer
-    model._offline = True
-    try:
-        total, callback = model._setup_learn(int(gradient_steps), callback, reset_num_timesteps, tb_log_name, progress_bar)
-        bonus_callback = find_bonus_callback(callback)
-        callback.on_training_start(locals(), globals())
-        while model.num_timesteps < total:
-            model.train(gradient_steps=1, batch_size=model.batch_size)
-            if ood_penalty and bonus_callback is not None and bonus_callback.bonus is not None and bonus_callback.beta > 0:
-                ood_loss = ood_penalty_step(model, bonus_callback.bonus_of, bonus_callback.beta)
-                model.logger.record("train/ood_penalty_loss", ood_loss.item())
-            model.num_timesteps += 1
-            model._update_current_progress_remaining(model.num_timesteps, total)
-            callback.update_locals(locals())
-            if not callback.on_step():
-                break
-            if log_interval > 0 and model.num_timesteps % log_interval == 0:
-                model.logger.record("time/gradient_steps", model.num_timesteps)
-                model.logger.dump(step=model.num_timesteps)
-        callback.on_training_end()
-    finally:
-        model._offline = False
-    return model
+def check_buffer_fits(buffer: HistoryReplayBuffer, model: "EPR") -> None:
+    """Raise a ValueError if a history buffer passed to ``learn_offline`` does not fit the model."""
+    if buffer.history_length != model.history_length:
+        raise ValueError(
+            f"The replay buffer builds windows of {buffer.history_length} steps, the model's history_length is "
+            f"{model.history_length}"
+        )
+    _check_space_match(buffer.observation_space, model.observation_space, "observation")
+    _check_space_match(buffer.action_space, model.action_space, "action")
+    if buffer.stored_size() == 0:
+        raise ValueError("The replay buffer passed to learn_offline() is empty (0 transitions)")

@@ -375,6 +375,16 @@ class EPRPolicy(BasePolicy):
         """phi (eq. 9) with this policy's omega and lambda."""
         return random_features(f_normalized, self.random_directions, self.energy_lambda)
 
+    def phi_of(self, history: th.Tensor, actions: th.Tensor, target: bool = False) -> th.Tensor:
+        """
+        phi(x, a) = phi(f~(x, a)) (eq. 9 on f~), the critic's and the bonus's input.
+
+        :param history: the window's features from :meth:`history_features`
+        :param actions: a, scaled to [-1, 1]
+        :param target: from the slow target copy of f
+        """
+        return self.phi(self.embed_history(history, actions, target=target))
+
     def q_values(
         self, history: th.Tensor, actions: th.Tensor, target_encoder: bool = False, target_critic: bool = False
     ) -> th.Tensor:
@@ -387,7 +397,7 @@ class EPRPolicy(BasePolicy):
         :param target_critic: the target critic heads
         """
         critic = self.critic_target if target_critic else self.critic
-        return critic(self.phi(self.embed_history(history, actions, target=target_encoder)))
+        return critic(self.phi_of(history, actions, target=target_encoder))
 
     def actor_input(self, history: th.Tensor) -> th.Tensor:
         """The actor reads the window; a learned per-step encoder (CNN) is trained by f, g and the critic only."""
