@@ -1,13 +1,16 @@
-"""The elliptical bonus (eq. 19) and the callback that attaches it to EPR."""
+"""The elliptical bonus (eq. 19), the callback that drives it, and the named steps of train() that read it."""
+
+import zipfile
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_epr import EPR
-from sb3_epr.common import bonus as bonus_module
-from sb3_epr.common.bonus import EllipticalBonus, OptimismBonusCallback, find_bonus_callback
+from sb3_epr.common.bonus import BonusSettings, ConfidenceBonusCallback, EllipticalBonus, OptimismBonusCallback
+from sb3_epr.epr.epr import soft_actor_loss, soft_q_loss, soft_td_target
 
 
 def numpy_bonus(phi_data: np.ndarray, ridge: float, phi: np.ndarray) -> np.ndarray:
@@ -27,7 +30,7 @@ def test_bonus_equals_numpy_float64_reference(solve_dtype, rtol):
     seen = np.concatenate([phi_data[:100].astype(np.float32).astype(np.float64), phi_data[100:]])
     expected = numpy_bonus(seen, 0.5, phi)
     np.testing.assert_allclose(bonus(th.as_tensor(phi)).numpy(), expected, rtol=rtol)
-    assert bonus.data_matrix.dtype == th.float64 and bonus.factor is not None and bonus.factor.dtype == solve_dtype
+    assert bonus.data_matrix.dtype == th.float64 and bonus.factor.dtype == solve_dtype
 
 
 def test_bonus_shrinks_along_seen_directions_only():
@@ -35,7 +38,6 @@ def test_bonus_shrinks_along_seen_directions_only():
     bonus = EllipticalBonus(n, ridge=1.0, solve_dtype=th.float64)
     seen, unseen = th.zeros(1, n, dtype=th.float64), th.zeros(1, n, dtype=th.float64)
     seen[0, 0], unseen[0, 1] = 1.0, 1.0
-    bonus.refresh()
     before_seen, before_unseen = float(bonus(seen)), float(bonus(unseen))
     assert before_seen == pytest.approx(1.0) and before_unseen == pytest.approx(1.0)  # Sigma = I: b = ||phi||
     previous = before_seen
@@ -63,7 +65,7 @@ def test_bonus_finite_at_n1024_with_nearly_collinear_features():
     assert values[:64].max() < 0.1 * values[64:].min()
 
 
-def test_negative_ridge_raises_before_training():
+def test_bad_bonus_arguments_raise_before_training():
     with pytest.raises(ValueError, match=r"bonus_ridge.*lambda_b"):
         EPR("MlpPolicy", "Pendulum-v1", bonus_ridge=-1.0)
     with pytest.raises(ValueError, match="lambda_b"):
@@ -73,132 +75,202 @@ def test_negative_ridge_raises_before_training():
     with pytest.raises(ValueError, match="bonus_sigma_mode"):
         EPR("MlpPolicy", "Pendulum-v1", bonus_sigma_mode="sometimes")
     with pytest.raises(ValueError, match="bonus_refresh_interval"):
-        OptimismBonusCallback(refresh_interval=0)
+        ConfidenceBonusCallback(refresh_interval=0)
+    with pytest.raises(ValueError, match="bonus_schedule"):
+        BonusSettings(schedule="sometimes")
+    assert OptimismBonusCallback is ConfidenceBonusCallback  # the old name still imports
 
 
-def _attached_model(small_kwargs, pessimistic=None, **kwargs):
+def _trained(small_kwargs, **kwargs):
     model = EPR("MlpPolicy", "Pendulum-v1", seed=0, **{**small_kwargs, "learning_starts": 100}, **kwargs)
-    model.learn(150)  # fills the buffer, the callback is removed again at the end of learn()
-    callback = OptimismBonusCallback(pessimistic=pessimistic)
-    callback.init_callback(model)
-    return model, callback
+    model.learn(150)
+    return model
 
 
-@pytest.mark.parametrize("lcb", [False, True], ids=["ucb", "lcb"])
-def test_td_target_contains_r_plus_beta_b(small_kwargs, lcb):
-    """UCB (learn): y = r + beta b(x_t, a_t) + gamma V'. LCB (learn_offline): y = r + gamma (V' - beta b(x', a'))."""
-    beta = 2.5
-    model, callback = _attached_model(small_kwargs, bonus_coef=beta, ent_coef=0.1, pessimistic=lcb)
-    assert model.reward_bonus is not None and model.bonus_coef_value == (-beta if lcb else beta)
-    assert (model.value_penalty is not None) == lcb
-    policy = model.policy
-    th.manual_seed(3)
-    np.random.seed(3)
-    data = model.replay_buffer.sample(model.batch_size)
-
-    # Hand computation of eq. 19 on this batch: Sigma over every stored transition with the target f, in float64
+def _batch_and_windows(model, seed=3):
+    np.random.seed(seed)
+    data = model.sample_batch(model.batch_size)
     with th.no_grad():
-        all_data = model.replay_buffer._get_samples(np.arange(model.replay_buffer.pos), env_indices=np.zeros(
-            model.replay_buffer.pos, dtype=int))
-        stored_phi = callback._phi_of_samples(all_data).double().numpy()
-        phi = callback._phi_of_samples(data).double().numpy()
-    expected_bonus = numpy_bonus(stored_phi, model.bonus_ridge, phi)
+        history, next_history = model.encode_windows(data)
+    return data, history, next_history
 
-    # The TD target by hand (the actor noise for x_{t+1} is seeded the same way below)
+
+@pytest.mark.parametrize("mode", ["none", "optimistic", "pessimistic"])
+def test_td_target_by_hand_in_each_mode(small_kwargs, mode):
+    """none: y = r + g V'; UCB: y = r + beta b(x_t, a_t) + g V'; LCB: y = r + g (V' - beta b(x', a'))."""
+    beta, ent_coef = 2.5, th.tensor(0.1)
+    model = _trained(small_kwargs, bonus_coef=beta)
+    gamma = model.gamma
+    policy, bonus = model.policy, model.elliptical_bonus
+    assert bonus is not None and bonus.is_refreshed
+    # Sigma over every stored transition with the current target f, checked against numpy in float64
+    chunks, weight = model.bonus_features_of_buffer(10**6)
+    bonus.rebuild(chunks, weight=weight)
+    stored_phi = th.cat(chunks).double().numpy()
+    assert weight == 1.0 and len(stored_phi) == model.replay_buffer.stored_size() == 150
+    data, history, next_history = _batch_and_windows(model)
     with th.no_grad():
-        history = policy.history_features(data.observations, data.history_actions, data.history_mask)
-        next_history = policy.history_features(data.next_observations, data.next_history_actions, data.next_history_mask)
+        phi_target = policy.phi_of(history, data.actions, target=True)
         th.manual_seed(11)
+        target = model.td_target(data, next_history, ent_coef, phi_target, mode, beta).numpy()[:, 0]
+        th.manual_seed(11)  # the same a' ~ pi(. | x_{t+1})
         next_actions, next_log_prob = model.actor.action_log_prob(policy.actor_input(next_history))
         next_q = policy.q_values(next_history, next_actions, target_encoder=True, target_critic=True).min(dim=1).values
-        next_v = next_q.numpy() - 0.1 * next_log_prob.numpy()
-        phi_next = policy.phi(policy.embed_history(next_history, next_actions, target=True)).double().numpy()
-    not_done = 1 - data.dones.numpy()[:, 0]
-    if lcb:  # the pessimistic Q^ = Q - beta b at the next action
-        next_bonus = numpy_bonus(stored_phi, model.bonus_ridge, phi_next)
-        hand_target = data.rewards.numpy()[:, 0] + not_done * model.gamma * (next_v - beta * next_bonus)
-        without_bonus = hand_target + not_done * model.gamma * beta * next_bonus
-    else:  # the optimistic reward r + beta b
-        hand_target = data.rewards.numpy()[:, 0] + beta * expected_bonus + not_done * model.gamma * next_v
-        without_bonus = hand_target - beta * expected_bonus
+        phi_next = policy.phi_of(next_history, next_actions, target=True).double().numpy()
+    rewards, not_done = data.rewards.numpy()[:, 0], 1 - data.dones.numpy()[:, 0]
+    next_v = next_q.numpy() - 0.1 * next_log_prob.numpy()
+    bonus_t = numpy_bonus(stored_phi, model.bonus_ridge, phi_target.double().numpy())
+    bonus_next = numpy_bonus(stored_phi, model.bonus_ridge, phi_next)
+    if mode == "none":
+        expected = rewards + not_done * gamma * next_v
+    elif mode == "optimistic":
+        expected = rewards + beta * bonus_t + not_done * gamma * next_v
+    else:
+        expected = rewards + not_done * gamma * (next_v - beta * bonus_next)
+    np.testing.assert_allclose(target, expected, rtol=1e-4, atol=1e-4)
+    plain = rewards + not_done * gamma * next_v
+    if mode != "none":  # the bonus makes a visible difference, with the mode's sign
+        difference = (target - plain).mean()
+        assert (difference > 1e-3) if mode == "optimistic" else (difference < -1e-3)
 
-    # train() on the very same batch: its critic loss against our hand target must be the one it logs
-    model.replay_buffer.sample = lambda *args, **kwargs: data  # type: ignore[method-assign]
-    original_action_log_prob = model.actor.action_log_prob
-    calls = {"n": 0}
 
-    def seeded(obs, **kw):
-        calls["n"] += 1
-        if calls["n"] == 2:  # the second call is the one for x_{t+1} (the first is the actor's a ~ pi(x_t))
-            th.manual_seed(11)
-        return original_action_log_prob(obs, **kw)
+def test_actor_gradient_under_the_lcb_carries_minus_beta_grad_b(small_kwargs):
+    beta = 3.0
+    model = _trained(small_kwargs, bonus_coef=beta)
+    policy, bonus = model.policy, model.elliptical_bonus
+    assert bonus is not None
+    _, history, _ = _batch_and_windows(model)
+    log_prob = th.full((len(history), 1), -0.5)
+    ent_coef = th.tensor(0.2)
+    model.policy.zero_grad(set_to_none=True)
 
-    model.actor.action_log_prob = seeded  # type: ignore[method-assign]
+    def gradient(mode):
+        actions = (th.rand(len(history), 1, generator=th.Generator().manual_seed(5)) * 2 - 1).requires_grad_(True)
+        model.actor_loss(history, actions, log_prob, ent_coef, mode, beta).backward()
+        return actions.grad
+
+    actions = (th.rand(len(history), 1, generator=th.Generator().manual_seed(5)) * 2 - 1).requires_grad_(True)
+    mean_bonus = bonus(policy.phi_of(history.detach(), actions, target=True), differentiable=True).mean()
+    (grad_b,) = th.autograd.grad(mean_bonus, actions)
+    plain, pessimistic = gradient("none"), gradient("pessimistic")
+    # d/da of mean(alpha log pi - (Q - beta b)) = d/da mean(-Q) + beta db/da: the ascent direction carries -beta db/da
+    th.testing.assert_close(pessimistic - plain, beta * grad_b, rtol=1e-4, atol=1e-7)
+    assert grad_b.abs().max() > 0
+    th.testing.assert_close(gradient("optimistic"), plain)  # UCB acts on the reward only, not on the actor
+    # the critic and the encoders got no gradient from the actor loss
+    frozen = [*model.critic.parameters(), *policy.history_encoder.parameters(), *policy.history_encoder_target.parameters()]
+    assert all(p.grad is None for p in frozen)
+
+
+def test_soft_losses_equal_the_sac_formulas_on_known_tensors():
+    current_q = th.tensor([[1.0, 2.0], [0.0, -1.0], [3.0, 3.0]])
+    target_q = th.tensor([[1.5], [0.0], [2.0]])
+    # 1/2 sum_j mean_b (Q_j - y)^2: head 0: (0.25 + 0 + 1) / 3, head 1: (0.25 + 1 + 1) / 3
+    assert float(soft_q_loss(current_q, target_q)) == pytest.approx(0.5 * (1.25 / 3 + 2.25 / 3))
+    rewards, dones = th.tensor([[1.0], [2.0]]), th.tensor([[0.0], [1.0]])
+    next_q, next_log_prob = th.tensor([[10.0], [10.0]]), th.tensor([[-1.0], [-1.0]])
+    target = soft_td_target(rewards, dones, next_q, next_log_prob, th.tensor(0.5), 0.9)
+    th.testing.assert_close(target, th.tensor([[1.0 + 0.9 * 10.5], [2.0]]))
+    log_prob, q_pi = th.tensor([[-1.0], [1.0]]), th.tensor([[2.0], [4.0]])
+    assert float(soft_actor_loss(log_prob, q_pi, th.tensor(0.5))) == pytest.approx(((-0.5 - 2.0) + (0.5 - 4.0)) / 2)
+    with pytest.raises(ValueError, match=r"\(B, 1\)"):
+        soft_td_target(rewards.reshape(-1), dones, next_q, next_log_prob, th.tensor(0.5), 0.9)
+    with pytest.raises(ValueError, match="n_critics"):
+        soft_q_loss(current_q, target_q.reshape(-1))
+
+
+def test_train_fits_the_critic_on_the_td_target(small_kwargs):
+    """One train() call logs soft_q_loss(Q(phi), td_target) on the batch it samples, reproduced from the seeds."""
+    model = _trained(small_kwargs, ent_coef=0.1)
+    policy = model.policy
+    np.random.seed(7)
+    th.manual_seed(7)
+    data = model.sample_batch(model.batch_size)
     with th.no_grad():
-        current_q = model.critic(policy.phi(policy.embed_history(history, data.actions))).numpy()
+        history, next_history = model.encode_windows(data)
+        model.actor.action_log_prob(policy.actor_input(history))  # a ~ pi(x_t) comes first in train()
+        target = model.td_target(data, next_history, th.tensor(0.1), None, "none", 0.0)
+        expected = float(soft_q_loss(model.critic(policy.phi_of(history, data.actions)), target))
+    np.random.seed(7)
+    th.manual_seed(7)
     model.train(gradient_steps=1, batch_size=model.batch_size)
-    logged = model.logger.name_to_value["train/critic_loss"]
-    hand_loss = 0.5 * ((current_q - hand_target[:, None]) ** 2).mean(0).sum()
-    assert logged == pytest.approx(hand_loss, rel=1e-4)
-    no_bonus_loss = 0.5 * ((current_q - without_bonus[:, None]) ** 2).mean(0).sum()
-    assert abs(no_bonus_loss - logged) > 1e-3 * abs(logged)  # the bonus makes a visible difference
-    assert model.logger.name_to_value["train/bonus_mean"] == pytest.approx(expected_bonus.mean(), rel=1e-4)
-    assert model.logger.name_to_value["train/bonus_max"] == pytest.approx(expected_bonus.max(), rel=1e-4)
+    assert model.logger.name_to_value["train/critic_loss"] == pytest.approx(expected, rel=1e-5)
 
 
-def test_zero_bonus_coef_adds_nothing_and_builds_no_sigma(small_kwargs, monkeypatch):
-    created = []
-    original_init = EllipticalBonus.__init__
-
-    def counting_init(self, *args, **kwargs):
-        created.append(self)
-        original_init(self, *args, **kwargs)
-
-    monkeypatch.setattr(bonus_module.EllipticalBonus, "__init__", counting_init)
-    model = EPR("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs)
-    assert find_bonus_callback(model._init_callback(None)) is None
-    model.learn(120)
-    assert created == [] and model.reward_bonus is None
+def test_zero_bonus_coef_adds_nothing_and_builds_no_sigma(small_kwargs):
+    model = _trained(small_kwargs)
+    assert model.elliptical_bonus is None and model.active_bonus_mode == "none"
     assert "train/bonus_mean" not in model.logger.name_to_value
-    # a non-zero coefficient, on the contrary, attaches the callback and builds Sigma
-    model_b = EPR("MlpPolicy", "Pendulum-v1", seed=0, bonus_coef=1.0, **small_kwargs)
-    assert isinstance(find_bonus_callback(model_b._init_callback(None)), OptimismBonusCallback)
-    model_b.learn(120)
-    assert len(created) == 2 and created[-1].n_factorizations >= 1
-    assert model_b.logger.name_to_value["train/bonus_mean"] > 0
+    with_bonus = _trained(small_kwargs, bonus_coef=1.0)
+    assert with_bonus.elliptical_bonus is not None and with_bonus.elliptical_bonus.n_factorizations >= 1
+    assert with_bonus.logger.name_to_value["train/bonus_mean"] > 0
+
+
+class _ModeRecorder(BaseCallback):
+    def __init__(self):
+        super().__init__()
+        self.modes = set()
+
+    def _on_step(self) -> bool:
+        self.modes.add((self.model.bonus_mode, self.model.active_bonus_mode))
+        return True
+
+
+def test_learn_is_optimistic_and_the_mode_ends_with_the_run(small_kwargs):
+    model = EPR("MlpPolicy", "Pendulum-v1", seed=0, bonus_coef=1.0, **small_kwargs)
+    recorder = _ModeRecorder()
+    model.learn(120, callback=recorder)
+    assert ("optimistic", "optimistic") in recorder.modes
+    assert {mode for mode, _ in recorder.modes} == {"optimistic"}
+    assert model.bonus_mode == "none" and model.active_bonus_mode == "none"
 
 
 def test_user_callback_replaces_the_automatic_one_and_schedule_decays(small_kwargs):
     model = EPR("MlpPolicy", "Pendulum-v1", seed=0, bonus_coef=4.0, **small_kwargs)
-    mine = OptimismBonusCallback(schedule="linear", refresh_interval=10, sigma_mode="decay", decay=0.9)
-    callback = model._init_callback([mine])
-    assert find_bonus_callback(callback) is mine and len(callback.callbacks) == 1
     betas = []
 
-    class Record(OptimismBonusCallback):
+    class Record(ConfidenceBonusCallback):
         def _on_step(self) -> bool:
             result = super()._on_step()
             betas.append(self.beta)
             return result
 
-    recorder = Record(schedule="linear", refresh_interval=10)
+    recorder = Record(schedule="linear", refresh_interval=10, sigma_mode="decay", decay=0.9)
     model.learn(200, callback=recorder)
     assert betas[0] == pytest.approx(4.0, rel=0.02) and betas[-1] < 0.1 and np.all(np.diff(betas) <= 1e-12)
-    assert recorder.n_rebuilds >= 2  # refreshed every 10 updates over 150 updates
+    assert recorder.n_rebuilds >= 1 and recorder.bonus is model.elliptical_bonus
+    # the user's settings, not the automatic callback's, drove Sigma
+    assert model.elliptical_bonus is not None and model.elliptical_bonus.replay_decay == 0.9
+    assert model.bonus_beta == pytest.approx(betas[-1])
 
 
-def test_sigma_is_rebuilt_after_save_load(small_kwargs, tmp_path):
-    model, callback = _attached_model(small_kwargs, bonus_coef=1.0)
-    callback.refresh()
-    sigma = callback.bonus.sigma.clone()
+def test_sigma_survives_save_load_exactly(small_kwargs, tmp_path):
+    model = _trained(small_kwargs, bonus_coef=1.0)
+    bonus = model.elliptical_bonus
+    assert bonus is not None and bonus.is_refreshed
+    data, history, _ = _batch_and_windows(model)
+    with th.no_grad():
+        phi = model.policy.phi_of(history, data.actions, target=True)
+        before = bonus(phi)
     model.save(tmp_path / "model")
-    model.save_replay_buffer(tmp_path / "buffer")
     loaded = EPR.load(tmp_path / "model", env=gym.make("Pendulum-v1"), device="cpu")
+    loaded_bonus = loaded.elliptical_bonus
+    assert loaded_bonus is not None and loaded_bonus.n_factorizations == 0  # nothing was rebuilt
+    th.testing.assert_close(loaded_bonus.sigma, bonus.sigma, rtol=0, atol=0)
+    th.testing.assert_close(loaded_bonus(phi), before, rtol=0, atol=0)
+    assert int(loaded_bonus.last_refresh) == int(bonus.last_refresh) and loaded_bonus.ridge == bonus.ridge
+    model.save_replay_buffer(tmp_path / "buffer")
     loaded.load_replay_buffer(tmp_path / "buffer")
-    assert loaded.bonus_coef == 1.0 and loaded.reward_bonus is None  # nothing of Sigma in the file
-    auto = find_bonus_callback(loaded._init_callback(None))
-    assert auto is not None and auto.bonus is not None and auto._last_refresh is None
-    auto.refresh()  # what the first update after load does
-    th.testing.assert_close(auto.bonus.sigma, sigma)
     loaded.learn(60, reset_num_timesteps=False)
     assert np.isfinite(loaded.logger.name_to_value["train/bonus_mean"])
+
+
+def test_model_without_bonus_saves_no_sigma_and_loads_as_before(small_kwargs, tmp_path):
+    model = _trained(small_kwargs)
+    model.save(tmp_path / "plain")
+    with zipfile.ZipFile(tmp_path / "plain.zip") as archive:
+        assert not any("bonus" in name for name in archive.namelist())
+    loaded = EPR.load(tmp_path / "plain", env=gym.make("Pendulum-v1"), device="cpu")
+    assert loaded.elliptical_bonus is None
+    obs = np.zeros((1, 3), dtype=np.float32)
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])

@@ -99,7 +99,7 @@ def test_windows_match_brute_force(n_envs, length, capacity, n_steps, optimize, 
     steps = np.arange(oldest, n_steps)
     for e in range(n_envs):
         positions = steps % capacity
-        samples = buffer._get_samples(positions, env_indices=np.full(len(steps), e))
+        samples = buffer.samples_at(positions, env_indices=np.full(len(steps), e))
         for row, s in enumerate(steps):
             obs, acts, mask, next_obs, next_mask = expected_window(records, e, int(s), length, oldest)
             np.testing.assert_array_equal(samples.observations[row].numpy(), obs)
@@ -158,7 +158,7 @@ def test_dict_buffer_stores_images_once_as_uint8():
         obs = {"image": np.full((1, 3, 8, 8), t, np.uint8), "goal": np.full((1, 3), t, np.float32)}
         nxt = {"image": np.full((1, 3, 8, 8), t + 1, np.uint8), "goal": np.full((1, 3), t + 1, np.float32)}
         buffer.add(obs, nxt, np.zeros((1, 2)), np.zeros(1), np.array([False]), [{}])
-    samples = buffer._get_samples(np.array([5]), env_indices=np.array([0]))
+    samples = buffer.samples_at(np.array([5]), env_indices=np.array([0]))
     assert samples.observations["image"].shape == (1, 4, 3, 8, 8)
     assert samples.observations["image"][0, :, 0, 0, 0].tolist() == [2, 3, 4, 5]
     assert samples.next_observations["goal"][0, :, 0].tolist() == [3, 4, 5, 6]

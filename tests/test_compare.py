@@ -105,7 +105,11 @@ def test_two_run_grid_on_local_ray(tmp_path):
     assert len(rows) == 2 and "Pendulum-v1" in table
     epr_iqm = report["summary"]["per_env"]["Pendulum-v1"]["EPR"]["iqm"]
     assert f"{epr_iqm:.1f}" in rows[0]
-    assert 0.0 <= report["summary"]["probability_of_improvement"]["EPR,SAC"]["value"] <= 1.0
+    # one seed each: P(EPR > SAC) is 1, 0 or 1/2 as EPR's score (its last evaluation) is above, below or equal
+    epr_score = report["runs"]["epr__Pendulum-v1__0"]["mean_returns"][-1]
+    sac_score = report["runs"]["sac__Pendulum-v1__0"]["mean_returns"][-1]
+    expected = 0.5 if epr_score == sac_score else float(epr_score > sac_score)
+    assert report["summary"]["probability_of_improvement"]["EPR,SAC"]["value"] == pytest.approx(expected)
     for name in ("learning_curves.png", "aggregate.png", "probability_of_improvement.png"):
         data = (out / name).read_bytes()
         assert data[:8] == PNG_MAGIC and len(data) > 2000, name

@@ -20,7 +20,7 @@ from sb3_epr.common.history import HistoryState
 def test_learn_and_evaluate(small_kwargs, history_length):
     model = EPR("MlpPolicy", "Pendulum-v1", history_length=history_length, seed=0, **small_kwargs)
     model.learn(200)
-    assert model._n_updates == 150
+    assert model.num_updates == 150
     assert isinstance(model.replay_buffer, HistoryReplayBuffer)
     assert model.replay_buffer.history_length == history_length
     mean, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=1)
@@ -45,14 +45,14 @@ def test_train_freq(small_kwargs, train_freq):
     model = EPR("MlpPolicy", "Pendulum-v1", train_freq=train_freq, seed=0, **small_kwargs)
     model.learn(400)
     # one gradient step per rollout: 100 rollouts of 4 steps, or 2 episodes of 200 steps
-    assert model._n_updates == (2 if train_freq == (1, "episode") else 100)
+    assert model.num_updates == (2 if train_freq == (1, "episode") else 100)
 
 
 def test_gradient_steps_minus_one(small_kwargs):
     small_kwargs["learning_starts"] = 0
     model = EPR("MlpPolicy", "Pendulum-v1", train_freq=5, gradient_steps=-1, seed=0, **small_kwargs)
     model.learn(100)
-    assert model._n_updates == 100
+    assert model.num_updates == 100
 
 
 def test_vec_normalize(small_kwargs):
@@ -148,22 +148,31 @@ def test_rollout_window_feeds_the_actor(small_kwargs):
     small_kwargs["learning_starts"] = 0
     model = EPR("MlpPolicy", "Pendulum-v1", history_length=4, seed=0, **small_kwargs)
     model.learn(210)  # one full episode (200 steps) and 10 more
-    window = model._rollout_window
+    window = model.rollout_window
     assert window is not None
     np.testing.assert_array_equal(window.history_mask, [[1, 1, 1, 1]])
     model.learn(2, reset_num_timesteps=True)
-    np.testing.assert_array_equal(model._rollout_window.history_mask, [[0, 1, 1, 1]])
+    np.testing.assert_array_equal(model.rollout_window.history_mask, [[0, 1, 1, 1]])
     # the buffer knows the reset: the first step after it starts an episode
     assert model.replay_buffer.episode_steps[210, 0] == 0
 
 
-def test_random_action_prob_one_is_uniform(small_kwargs):
+@pytest.mark.parametrize("random_action_prob", [0.0, 1.0])
+def test_random_action_prob_one_is_uniform(small_kwargs, random_action_prob):
     small_kwargs["learning_starts"] = 0
-    model = EPR("MlpPolicy", "Pendulum-v1", random_action_prob=1.0, seed=0, **small_kwargs)
+    model = EPR("MlpPolicy", "Pendulum-v1", random_action_prob=random_action_prob, seed=0, **small_kwargs)
     model.learn(1)  # set up the window
-    actions = np.array([model._sample_action(0)[0][0, 0] for _ in range(300)])
-    # the (untrained, near-deterministic) policy would cluster; uniform on [-2, 2] spreads
-    assert actions.min() < -1.5 and actions.max() > 1.5
+    with th.no_grad():  # a policy that always pushes to the right: tanh(3 +- noise) ~ +1
+        model.actor.mu.bias.fill_(3.0)
+        model.actor.mu.weight.zero_()
+    actions = np.array([model._sample_action(0)[0][0, 0] for _ in range(2000)])
+    # chi-square of 8 equal bins of [-2, 2] against the uniform distribution
+    counts, _ = np.histogram(actions, bins=8, range=(-2.0, 2.0))
+    chi2 = float(((counts - 250.0) ** 2 / 250.0).sum())
+    if random_action_prob == 1.0:
+        assert chi2 < 24.3  # p > 0.001 with 7 degrees of freedom: uniform
+    else:
+        assert chi2 > 1000.0 and np.mean(actions > 1.0) > 0.9  # the policy's own actions: far from uniform
 
 
 @pytest.mark.parametrize("critic_trains_encoder", [True, False])
@@ -172,15 +181,16 @@ def test_critic_gradient_reaches_f_only_when_asked(small_kwargs, critic_trains_e
     model = EPR("MlpPolicy", "Pendulum-v1", critic_trains_encoder=critic_trains_encoder, seed=0, **small_kwargs)
     model.learn(64)
     policy = model.policy
-    data = model.replay_buffer.sample(32)
-    history = policy.history_features(data.observations, data.history_actions, data.history_mask)
-    if critic_trains_encoder:
-        phi = policy.phi(policy.embed_history(history, data.actions))
-    else:
-        with th.no_grad():
-            phi = policy.phi(policy.embed_history(history, data.actions, target=True))
-    policy.history_encoder.zero_grad()
-    model.critic(phi).sum().backward()
-    grads = [p.grad for p in policy.history_encoder.parameters()]
-    has_grad = any(g is not None and g.abs().sum() > 0 for g in grads)
-    assert has_grad == critic_trains_encoder
+    # the gradient of eq. 18 alone on f, on the batch that train() draws next (same seed)
+    np.random.seed(4)
+    data = model.sample_batch(model.batch_size)
+    history, _ = model.encode_windows(data)
+    policy.zero_grad(set_to_none=True)
+    model.representation_loss(policy.embed_history(history, data.actions), data.next_observations).backward()
+    representation_grads = [p.grad.clone() for p in policy.history_encoder.parameters()]
+    # one train() step: f's gradient is eq. 18's plus, in the joint form only, the critic's TD loss
+    np.random.seed(4)
+    model.train(gradient_steps=1, batch_size=model.batch_size)
+    train_grads = [p.grad for p in policy.history_encoder.parameters()]
+    same = all(th.allclose(a, b, rtol=1e-5, atol=1e-8) for a, b in zip(representation_grads, train_grads, strict=True))
+    assert same != critic_trains_encoder

@@ -60,13 +60,25 @@ def test_learn_on_pixels_trains_the_encoder(setup, small_kwargs):
     assert len(before) == 6  # the three convolutions (weight and bias) of one SmallCNN
     model.learn(200)
     assert model.num_timesteps == 200
-    assert model._n_updates == 200 - small_kwargs["learning_starts"]
+    assert model.num_updates == 200 - small_kwargs["learning_starts"]
     # the per-step encoder is trained (by f, g and the critic)
     assert all(not th.equal(b, a) for b, a in zip(before, conv_weights(model.policy), strict=True))
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
     # the env's own episodes (50 steps) run through predict with the window as state
-    mean_return, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=1)
-    assert -50.0 <= mean_return <= 0.0  # FetchReach's sparse reward: -1 per step away from the goal
+    _, lengths = evaluate_policy(model, model.get_env(), n_eval_episodes=1, return_episode_rewards=True)
+    assert lengths == [50]
+    # the state that predict returns is the window of the last L observations it was given
+    env = model.get_env()
+    obs, state, start = env.reset(), None, np.ones(1, dtype=bool)
+    seen = []
+    for _ in range(4):
+        seen.append(obs)
+        _, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+        obs, _, done, _ = env.step(state.last_actions * 0)  # any action
+        start = done
+    np.testing.assert_array_equal(state.history_mask, np.ones((1, 3)))
+    for key in ("observation",) if isinstance(seen[0], dict) and "observation" in seen[0] else ():
+        np.testing.assert_array_equal(state.observations[key][:, -1], seen[-1][key])
 
 
 @pytest.mark.parametrize(
@@ -78,7 +90,7 @@ def test_default_extractors_at_36x36(env_id, policy, extractor, small_kwargs):
     model = EPR(policy, gym.make(env_id, width=36, height=36), history_length=2, buffer_size=500, seed=0, **small_kwargs)
     assert type(model.policy.features_extractor) is extractor
     model.learn(small_kwargs["learning_starts"] + 10)
-    assert model._n_updates == 10
+    assert model.num_updates == 10
 
 
 @pytest.mark.parametrize("setup", list(SETUPS))
@@ -215,10 +227,10 @@ def test_dict_windows_with_vec_normalize(small_kwargs):
     env = VecNormalize(DummyVecEnv([lambda: gym.make("FetchReachPixels-v4", width=SIZE, height=SIZE)]), norm_obs_keys=["goal"])
     model = make_model("multi_input", small_kwargs, history_length=2, env=env)
     model.learn(small_kwargs["learning_starts"] + 5)  # sampling windows through VecNormalize used to raise a KeyError
-    assert model._n_updates == 5
+    assert model.num_updates == 5
     buffer = model.replay_buffer
     batch_inds = np.array([10, 20, 30])  # inside the first 50-step episode: both steps of each window are valid
-    samples = buffer._get_samples(batch_inds, env=env, env_indices=np.zeros(3, dtype=int))
+    samples = buffer.samples_at(batch_inds, env_indices=np.zeros(3, dtype=int), env=env)
     raw_goals = buffer.observations["goal"][np.stack([batch_inds - 1, batch_inds], axis=1), 0]  # (3, 2, 3)
     rms = env.obs_rms["goal"]
     expected = np.clip((raw_goals - rms.mean) / np.sqrt(rms.var + env.epsilon), -env.clip_obs, env.clip_obs)

@@ -7,7 +7,7 @@ import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_epr import EPR
-from sb3_epr.common.bonus import OptimismBonusCallback
+from sb3_epr.common.bonus import ConfidenceBonusCallback
 from sb3_epr.epr.offline import load_offline_buffer
 
 minari = pytest.importorskip("minari")
@@ -59,18 +59,20 @@ def test_minari_dataset_trains_offline_and_evaluates(minari_dataset):
     model.learn_offline("pendulum/scripted-v0", gradient_steps=150, log_interval=0, ood_penalty=True)  # by local id
     assert env_steps == []  # the env is never stepped
     assert model.replay_buffer.size() == minari_dataset.total_steps == 800
-    assert model.num_timesteps == 150 and model._n_updates == 150
+    assert model.num_timesteps == 150 and model.num_updates == 150
     assert model.logger.name_to_value["train/bonus_mean"] > 0
     assert np.isfinite(model.logger.name_to_value["train/ood_penalty_loss"])
-    mean, _ = evaluate_policy(model, gym.make("Pendulum-v1", max_episode_steps=100), n_eval_episodes=1)
-    assert np.isfinite(mean) and mean <= 0
+    rewards, lengths = evaluate_policy(
+        model, gym.make("Pendulum-v1", max_episode_steps=100), n_eval_episodes=1, return_episode_rewards=True
+    )
+    assert lengths == [100] and np.isfinite(rewards).all()  # the window runs a whole episode through predict
     # the object works as the id does
     other = offline_model(history_length=2)
     other.learn_offline(minari_dataset, gradient_steps=5)
     assert other.replay_buffer.size() == 800
 
 
-def _lcb_q_gap(model: EPR, data, bonus: OptimismBonusCallback | None) -> float:
+def _lcb_q_gap(model: EPR, data, beta: float) -> float:
     """
     mean Q^(x, a_data) - mean Q^(x, a_ood), with a_ood the action of opposite sign at full scale and Q^ the Q the
     model plans with: min_j Q_j - beta b under the LCB (Sigma refreshed with the final f), min_j Q_j without it.
@@ -82,9 +84,8 @@ def _lcb_q_gap(model: EPR, data, bonus: OptimismBonusCallback | None) -> float:
         q = {}
         for name, actions in (("data", data.actions), ("ood", ood)):
             q[name] = policy.q_values(history, actions).min(dim=1).values
-            if bonus is not None:
-                phi = policy.phi(policy.embed_history(history, actions, target=True))
-                q[name] = q[name] - bonus.beta * bonus.bonus_of(phi)
+            if beta:
+                q[name] = q[name] - beta * model.elliptical_bonus(policy.phi_of(history, actions, target=True))
     return float((q["data"] - q["ood"]).mean())
 
 
@@ -92,13 +93,14 @@ def test_lcb_lowers_q_on_out_of_distribution_actions(minari_dataset):
     gaps, distance = {}, {}
     for beta in (0.0, 5.0):
         model = offline_model(seed=1, bonus_ridge=0.01, bonus_refresh_interval=50, tau=0.02)
-        bonus = OptimismBonusCallback(bonus_coef=beta) if beta else None
+        bonus = ConfidenceBonusCallback(bonus_coef=beta) if beta else None
         model.learn_offline(minari_dataset, gradient_steps=400, callback=bonus, log_interval=0)
-        if bonus is not None:
-            bonus.refresh()
+        if beta:  # Sigma with the final f
+            assert model.elliptical_bonus is not None and model.bonus_beta == beta
+            model.elliptical_bonus.rebuild(*model.bonus_features_of_buffer(10**6))
         np.random.seed(0)
         data = model.replay_buffer.sample(512)
-        gaps[beta] = _lcb_q_gap(model, data, bonus)
+        gaps[beta] = _lcb_q_gap(model, data, beta)
         with th.no_grad():
             history = model.policy.history_features(data.observations, data.history_actions, data.history_mask)
             distance[beta] = float((model.actor(history, deterministic=True) - data.actions).abs().mean())
@@ -117,7 +119,7 @@ def _online_model(small_kwargs, history_length=3):
 
 def _all_windows(buffer):
     inds = np.arange(buffer.size())
-    return buffer._get_samples(inds, env_indices=np.zeros(len(inds), dtype=int))
+    return buffer.samples_at(inds, env_indices=np.zeros(len(inds), dtype=int))
 
 
 def _assert_same_windows(a, b):
@@ -192,7 +194,7 @@ def test_bad_datasets_raise_before_training(change, match):
     params = {k: v.clone() for k, v in model.policy.state_dict().items()}
     with pytest.raises(ValueError, match=match):
         model.learn_offline(data, gradient_steps=10)
-    assert model._n_updates == 0
+    assert model.num_updates == 0
     for name, value in model.policy.state_dict().items():
         assert th.equal(value, params[name]), name
 
@@ -207,3 +209,83 @@ def test_mismatched_minari_spaces_and_unknown_ids_raise(minari_dataset, tmp_path
         model.learn_offline(42, gradient_steps=5)
     with pytest.raises(ValueError, match="gradient_steps"):
         model.learn_offline(_arrays(obs_dim=2), gradient_steps=0)
+
+
+def _d4rl_arrays():
+    """Two episodes in D4RL's layout: rows 0-4 cut by a time-out at row 4, rows 5-8 ending in a termination."""
+    rng = np.random.default_rng(1)
+    n = 9
+    return dict(
+        observations=rng.normal(size=(n, 3)).astype(np.float32),
+        actions=rng.uniform(-2, 2, size=(n, 1)).astype(np.float32),
+        rewards=np.arange(n, dtype=np.float64),
+        terminals=np.arange(n) == 8,
+        timeouts=np.arange(n) == 4,
+    )
+
+
+def test_d4rl_layout_pairs_next_rows_and_drops_cut_transitions(capsys):
+    data = _d4rl_arrays()
+    model = offline_model(history_length=2, verbose=1)
+    buffer = model.load_offline_dataset(data)
+    assert "dropped 1 transitions" in capsys.readouterr().out
+    kept = np.array([0, 1, 2, 3, 5, 6, 7, 8])  # row 4 (time-out) has no successor in its episode
+    assert buffer.size() == len(kept)
+    np.testing.assert_array_equal(buffer.rewards[: len(kept), 0], data["rewards"][kept])
+    np.testing.assert_array_equal(buffer.observations["obs"][: len(kept), 0], data["observations"][kept])
+    next_rows = np.array([1, 2, 3, 4, 6, 7, 8, 8])  # the next row; the final terminal pairs with itself
+    np.testing.assert_array_equal(buffer.next_observations["obs"][: len(kept), 0], data["observations"][next_rows])
+    np.testing.assert_array_equal(buffer.episode_steps[: len(kept), 0], [0, 1, 2, 3, 0, 1, 2, 3])
+    samples = _all_windows(buffer)
+    np.testing.assert_array_equal(samples.dones[:, 0].numpy(), [0, 0, 0, 0, 0, 0, 0, 1])
+    # the window of row 5 starts a new episode: row 3 is not in it
+    np.testing.assert_array_equal(samples.history_mask[4].numpy(), [0, 1])
+
+
+def test_vectorised_load_equals_one_add_per_transition():
+    data = _arrays(n=60)
+    model = offline_model(history_length=3)
+    vectorised = model.load_offline_dataset(data)
+    reference = load_offline_buffer(data, offline_model(history_length=3))
+    reference.reset()
+    reference.start_new_episodes()
+    scaled = model.policy.scale_action(data["actions"])
+    for t in range(60):
+        infos = [{"TimeLimit.truncated": bool(data["truncations"][t])}]
+        done = np.array([data["terminations"][t] or data["truncations"][t]])
+        reference.add(data["observations"][t : t + 1], data["next_observations"][t : t + 1], scaled[t : t + 1],
+                      data["rewards"][t : t + 1], done, infos)
+    _assert_same_windows(_all_windows(vectorised), _all_windows(reference))
+
+
+def test_learn_offline_continues_without_reloading_and_never_replaces_silently(small_kwargs):
+    data = _arrays()
+    model = offline_model()
+    model.learn_offline(data, gradient_steps=5, log_interval=0)
+    first_buffer = model.replay_buffer
+    model.learn_offline(data, gradient_steps=5, log_interval=0, reset_num_timesteps=False)  # the same object
+    assert model.replay_buffer is first_buffer and model.num_updates == 10
+    model.learn_offline(model.replay_buffer, gradient_steps=5, log_interval=0, reset_num_timesteps=False)
+    assert model.replay_buffer is first_buffer and model.num_updates == 15
+    # another dataset while the buffer holds one: refused, the buffer is kept
+    with pytest.raises(ValueError, match="would replace the replay buffer"):
+        model.learn_offline(_arrays(n=40), gradient_steps=5)
+    assert model.replay_buffer is first_buffer
+    model.learn_offline(_arrays(n=40), gradient_steps=5, replace_buffer=True)
+    assert model.replay_buffer.size() == 40
+    # a buffer filled by learn() is refused too
+    online = _online_model(small_kwargs, history_length=1)
+    online_buffer = online.replay_buffer
+    with pytest.raises(ValueError, match=r"holds 130 transitions"):
+        online.learn_offline(data, gradient_steps=5)
+    assert online.replay_buffer is online_buffer and online.num_updates == 130 - small_kwargs["learning_starts"]
+
+
+def test_learn_offline_takes_a_loaded_buffer_and_checks_its_window():
+    data = _arrays()
+    buffer = offline_model(history_length=2).load_offline_dataset(data)
+    model = offline_model(history_length=2)
+    model.learn_offline(buffer, gradient_steps=3, log_interval=0)
+    assert model.replay_buffer is buffer and model.num_updates == 3
+    with pytest.raises(ValueError, match="windows of 2 steps"):
+        offline_model(history_length=3).learn_offline(buffer, gradient_steps=3)

@@ -40,7 +40,7 @@ def test_round_trip_same_actions_parameters_and_omega(small_kwargs, tmp_path):
     # learning continues after load(env=...)
     loaded.learn(100)
     assert loaded.num_timesteps == 100
-    assert loaded._n_updates > 0
+    assert loaded.num_updates > 0
 
 
 def test_replay_buffer_round_trip_and_resume(small_kwargs, tmp_path):

@@ -82,8 +82,7 @@ def test_paper_config_is_table_5():
         net_arch = eval(entry["policy_kwargs"])["net_arch"]
         assert net_arch["f"] == net_arch["g"] == [1024, 1024, 1024] and net_arch["qf"] == [1024]
         assert net_arch["pi"] == ([1024, 1024] if env_id.startswith("DMC") else [256, 256])
-        if "bonus_coef" in inspect.signature(EPR.__init__).parameters:
-            assert entry.get("bonus_coef", 0.0) == (5.0 if env_id.startswith("DMC") else 0.0)
+        assert entry.get("bonus_coef", 0.0) == (5.0 if env_id.startswith("DMC") else 0.0)
 
 
 def test_register_and_sampler():

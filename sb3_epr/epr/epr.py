@@ -501,6 +501,11 @@ class EPR(OffPolicyAlgorithm):
         return total_timesteps, callback
 
     # ------------------------------------------------------------------ acting
+    @property
+    def rollout_window(self) -> HistoryWindow | None:
+        """The per-env window x_t that the actor reads while ``learn()`` collects (None before the first run)."""
+        return self._rollout_window
+
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
