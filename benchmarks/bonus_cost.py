@@ -8,23 +8,20 @@ Cholesky) is timed apart and amortised over K updates. A last row repeats n = 10
 (f, g 1024 x 3, W3 1024, d = 256: what n = 1024 goes with, see ``zoo_configs/epr_paper.yml``).
 Prints a table and writes ``benchmarks/results/bonus_cost.json``.
 
-    .venv/bin/python benchmarks/bonus_cost.py
+    .venv/bin/python -m benchmarks.bonus_cost
 """
 
 import argparse
 import json
 import pathlib
-import sys
 import time
 
 import numpy as np
 import torch as th
 
+from benchmarks.speed import PAPER_EPR  # the paper's network sizes, in one place
 from sb3_epr import EPR
-from sb3_epr.common.bonus import OptimismBonusCallback
-
-sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from speed import PAPER_EPR  # the paper's network sizes, in one place
+from sb3_epr.common.bonus import ConfidenceBonusCallback
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 
@@ -42,31 +39,33 @@ def measure(n: int, updates: int, rounds: int, refresh_interval: int, paper: boo
     model = EPR("MlpPolicy", "Pendulum-v1", learning_starts=1000, seed=0, bonus_refresh_interval=refresh_interval,
                 **sizes)
     model.learn(1001)  # fills the buffer with 1001 transitions
-    callback = OptimismBonusCallback(bonus_coef=1.0)
-    callback.init_callback(model)
-    rebuilds = []
-    for _ in range(3):
-        start = time.process_time()
-        callback.refresh()
-        rebuilds.append(time.process_time() - start)
-    rebuild = float(np.median(rebuilds))
-    hook = model.reward_bonus
-    settings = {"plain": (None, 0.0), "bonus": (hook, 1.0)}
-    times: dict[str, list[float]] = {"plain": [], "bonus": []}
-    timed_train(model, updates)  # warm-up
-    for round_index in range(rounds):
-        # paired blocks, the order alternating from round to round so that drifts cancel
-        order = ("plain", "bonus") if round_index % 2 == 0 else ("bonus", "plain")
-        for name in order:
-            model.reward_bonus, model.bonus_coef_value = settings[name]
-            times[name].append(timed_train(model, updates))
+    callback = ConfidenceBonusCallback(bonus_coef=1.0)
+    with model.bonus_mode_scope("optimistic"):  # train() by hand, as learn() runs it (UCB)
+        callback.init_callback(model)  # attaches Sigma to the model, beta = 1
+        rebuilds = []
+        for _ in range(3):
+            start = time.process_time()
+            callback.refresh()
+            rebuilds.append(time.process_time() - start)
+        rebuild = float(np.median(rebuilds))
+        betas = {"plain": 0.0, "bonus": 1.0}  # beta = 0: train() reads no bonus at all
+        times: dict[str, list[float]] = {"plain": [], "bonus": []}
+        timed_train(model, updates)  # warm-up
+        for round_index in range(rounds):
+            # paired blocks, the order alternating from round to round so that drifts cancel
+            order = ("plain", "bonus") if round_index % 2 == 0 else ("bonus", "plain")
+            for name in order:
+                model.set_bonus_beta(betas[name])
+                times[name].append(timed_train(model, updates))
     ratios = np.array(times["bonus"]) / np.array(times["plain"])
     t_plain, t_bonus = float(np.median(times["plain"])), float(np.median(times["bonus"]))
-    # the hook alone, on a batch of phi
+    # b alone, on a batch of phi
+    bonus = model.elliptical_bonus
+    assert bonus is not None
     phi = th.rand(model.batch_size, n)
     start = time.process_time()
     for _ in range(50):
-        callback.bonus(phi)
+        bonus(phi)
     solve = (time.process_time() - start) / 50
     amortised = rebuild / refresh_interval
     return dict(n=n, sizes="paper" if paper else "default",
@@ -83,6 +82,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=20, help="paired (plain, bonus) blocks per size")
     parser.add_argument("--refresh-interval", type=int, default=1000)
     parser.add_argument("--paper-rounds", type=int, default=6, help="rounds of the paper-size row (0: skip it)")
+    parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "bonus_cost.json")
     args = parser.parse_args()
     th.set_num_threads(1)
     rows = [measure(n, args.updates, args.rounds, args.refresh_interval) for n in args.sizes]
@@ -94,8 +94,8 @@ def main() -> None:
         print(f"{r['sizes']:>8}{r['n']:>6}"
               f"{r['update_s'] * 1e3:>11.2f}{r['update_with_bonus_s'] * 1e3:>11.2f}{r['solve_s'] * 1e3:>10.2f}"
               f"{r['rebuild_s'] * 1e3:>12.1f}{r['overhead_measured']:>18.1%}{r['overhead_solve']:>18.1%}")
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "bonus_cost.json").write_text(json.dumps(dict(args=vars(args), rows=rows), indent=1))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(dict(args={**vars(args), "out": str(args.out)}, rows=rows), indent=1, default=str))
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ import argparse
 import json
 import pathlib
 import statistics
-import sys
 import time
 from typing import Any
 
@@ -35,11 +34,9 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
+from benchmarks.image_buffer_memory import array_bytes  # the buffer's numpy bytes, counted in one place
 from sb3_epr import EPR
 from sb3_epr.common.buffers import HistoryReplayBuffer
-
-sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from image_buffer_memory import array_bytes  # the buffer's numpy bytes, counted in one place
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 PAPER_EPR = dict(

@@ -857,6 +857,23 @@ class EPR(OffPolicyAlgorithm):
             raise ValueError(f"beta must be a finite number >= 0, got {beta!r}")
         self._bonus_beta = float(beta)
 
+    @contextmanager
+    def bonus_mode_scope(self, mode: BonusMode) -> Iterator[None]:
+        """
+        Run the body in a bonus mode: ``learn()`` runs in ``"optimistic"``, ``learn_offline()`` in
+        ``"pessimistic"``, and outside of them the mode is ``"none"``. Use it to call :meth:`train` by hand with a
+        bonus (a benchmark, say).
+
+        :param mode: ``"none"``, ``"optimistic"`` or ``"pessimistic"``
+        """
+        if mode not in ("none", "optimistic", "pessimistic"):
+            raise ValueError(f"mode must be 'none', 'optimistic' or 'pessimistic', got {mode!r}")
+        previous, self._bonus_mode = self._bonus_mode, mode
+        try:
+            yield
+        finally:
+            self._bonus_mode = previous
+
     @property
     def bonus_attached(self) -> bool:
         """Whether a ConfidenceBonusCallback drives the bonus in this run."""
@@ -906,9 +923,8 @@ class EPR(OffPolicyAlgorithm):
         progress_bar: bool = False,
     ) -> SelfEPR:
         """SB3's ``learn``; the bonus, if any, is optimistic (UCB: r + beta b)."""
-        self._bonus_mode = "optimistic"
         self._offline_source = None  # the buffer now also holds collected transitions
-        try:
+        with self.bonus_mode_scope("optimistic"):
             return super().learn(
                 total_timesteps=total_timesteps,
                 callback=callback,
@@ -917,8 +933,6 @@ class EPR(OffPolicyAlgorithm):
                 reset_num_timesteps=reset_num_timesteps,
                 progress_bar=progress_bar,
             )
-        finally:
-            self._bonus_mode = "none"
 
     def load_offline_dataset(self, dataset: Any) -> HistoryReplayBuffer:
         """
@@ -971,8 +985,7 @@ class EPR(OffPolicyAlgorithm):
         if isinstance(gradient_steps, bool) or int(gradient_steps) < 1:
             raise ValueError(f"gradient_steps must be a positive integer, got {gradient_steps!r}")
         self.replay_buffer = self._offline_buffer(dataset, replace_buffer)
-        self._bonus_mode = "pessimistic"
-        try:
+        with self.bonus_mode_scope("pessimistic"):
             total, callback = self._setup_learn(int(gradient_steps), callback, reset_num_timesteps, tb_log_name, progress_bar)
             callback.on_training_start(locals(), globals())
             while self.num_timesteps < total:
@@ -988,8 +1001,6 @@ class EPR(OffPolicyAlgorithm):
                     self.logger.record("time/gradient_steps", self.num_timesteps)
                     self.logger.dump(step=self.num_timesteps)
             callback.on_training_end()
-        finally:
-            self._bonus_mode = "none"
         return self
 
     def _offline_buffer(self, dataset: Any, replace_buffer: bool) -> HistoryReplayBuffer:

@@ -1,0 +1,273 @@
+"""
+What every benchmark shares: one evaluation protocol, one result schema, the statistics and one curve plot.
+
+- :class:`EvalProtocol`: deterministic evaluation every ``eval_freq`` steps over ``eval_episodes`` episodes (SB3's
+  ``EvalCallback`` while learning, :func:`evaluate` where a script steps by hand, e.g. offline); a run's score is
+  its mean return over the last ``final_evals`` = 4 evaluations, as in the paper.
+- :class:`RunResult`: one run (algorithm, env, seed, evaluation curve, wall time, config) and its JSON form,
+  ``{"algo", "env", "seed", "timesteps", "mean_returns", "wall_s", "config", "unit", "extra"}``. Result files are
+  ``{"summary": ..., "runs": {key: RunResult}}``; :func:`load_results` / :func:`save_results` read and write them.
+- :func:`iqm`, :func:`improvement_probability`, :func:`interval_estimates`: rliable's statistics (IQM, P(X > Y),
+  95% stratified bootstrap CIs), vectorised.
+- :func:`plot_curves`: the learning-curve figure of every script, drawn with rliable's
+  ``plot_sample_efficiency_curve`` (IQM over seeds and its 95% bootstrap CI).
+"""
+
+import dataclasses
+import json
+import pathlib
+import tempfile
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+FINAL_EVALS = 4  # the paper scores a run by the mean of its last 4 evaluations
+
+
+@dataclass(frozen=True)
+class EvalProtocol:
+    """
+    Deterministic evaluation every ``eval_freq`` steps over ``eval_episodes`` episodes; the score of a run is its
+    mean return over its last ``final_evals`` evaluations.
+
+    :param eval_freq: steps (env steps online, gradient steps offline) between two evaluations
+    :param eval_episodes: episodes per evaluation
+    :param final_evals: evaluations averaged into a run's score
+    """
+
+    eval_freq: int
+    eval_episodes: int
+    final_evals: int = FINAL_EVALS
+
+    def callback(self, eval_env: Any, **kwargs: Any) -> Any:
+        """SB3's ``EvalCallback`` with this protocol (deterministic, silent, logs to a temporary folder)."""
+        from stable_baselines3.common.callbacks import EvalCallback
+
+        return EvalCallback(
+            eval_env,
+            eval_freq=self.eval_freq,
+            n_eval_episodes=self.eval_episodes,
+            deterministic=True,
+            verbose=0,
+            log_path=tempfile.mkdtemp(),
+            **kwargs,
+        )
+
+    def evaluate(self, model: Any, env: Any) -> tuple[float, float]:
+        """One evaluation of this protocol by hand: mean and std of the deterministic return."""
+        return evaluate(model, env, self.eval_episodes)
+
+    def as_dict(self) -> dict[str, int]:
+        return dataclasses.asdict(self)
+
+
+def evaluate(model: Any, env: Any, n_episodes: int) -> tuple[float, float]:
+    """Mean and std of the deterministic return over ``n_episodes`` (SB3's ``evaluate_policy``, with the state)."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    mean, std = evaluate_policy(model, env, n_eval_episodes=n_episodes, deterministic=True)
+    return float(mean), float(std)
+
+
+@dataclass
+class RunResult:
+    """
+    One run of a benchmark: its evaluation curve and what produced it.
+
+    :param algo: the algorithm (or configuration) name
+    :param env: the env id
+    :param seed: the seed
+    :param timesteps: the steps at which it was evaluated
+    :param mean_returns: the mean deterministic return of each evaluation
+    :param wall_s: the wall time of the run
+    :param config: the settings that must match for a stored run to be reused
+    :param unit: what ``timesteps`` counts: ``"env steps"`` or ``"gradient steps"`` (offline)
+    :param extra: anything else a script records (per-evaluation std, best training return, ...)
+    """
+
+    algo: str
+    env: str
+    seed: int
+    timesteps: list[int]
+    mean_returns: list[float]
+    wall_s: float = float("nan")
+    config: dict[str, Any] = field(default_factory=dict)
+    unit: str = "env steps"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def score(self, final_evals: int = FINAL_EVALS) -> float:
+        """The mean return over the last ``final_evals`` evaluations."""
+        return final_score(self.mean_returns, final_evals)
+
+    @classmethod
+    def from_callback(cls, callback: Any, **kwargs: Any) -> "RunResult":
+        """The curve an ``EvalCallback`` recorded."""
+        returns = np.asarray(callback.evaluations_results).mean(axis=1)
+        timesteps = [int(t) for t in callback.evaluations_timesteps]
+        return cls(timesteps=timesteps, mean_returns=[float(r) for r in returns], **kwargs)
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, record: dict[str, Any]) -> "RunResult":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(record) - names
+        if unknown:
+            raise ValueError(f"Not a RunResult record: unknown keys {sorted(unknown)} (expected {sorted(names)})")
+        return cls(**record)
+
+
+def final_score(mean_returns: list[float] | np.ndarray, final_evals: int = FINAL_EVALS) -> float:
+    """A run's score: its mean return over its last ``final_evals`` evaluations."""
+    return float(np.mean(np.asarray(mean_returns)[-final_evals:]))
+
+
+def load_results(path: pathlib.Path) -> tuple[dict[str, RunResult], Any]:
+    """The runs and the summary of a result file (empty when the file does not exist)."""
+    if not path.exists():
+        return {}, None
+    data = json.loads(path.read_text())
+    return {key: RunResult.from_json(record) for key, record in data["runs"].items()}, data.get("summary")
+
+
+def save_results(path: pathlib.Path, runs: dict[str, RunResult], summary: Any, **header: Any) -> None:
+    """Write a result file (``header`` keys first, e.g. the script's settings); written whole, then renamed."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {**header, "summary": summary, "runs": {key: run.to_json() for key, run in runs.items()}}
+    temporary = path.with_suffix(path.suffix + ".tmp")
+    temporary.write_text(json.dumps(data, indent=1, default=str))
+    temporary.replace(path)
+
+
+def seed_statistics(runs: list[RunResult], final_evals: int = FINAL_EVALS) -> dict[str, float]:
+    """Over the seeds of one configuration: mean/std of the last evaluation, of the score, mean of the best one,
+    mean over all evaluations (learning speed), and the mean wall time."""
+    last = np.array([r.mean_returns[-1] for r in runs])
+    scores = np.array([r.score(final_evals) for r in runs])
+    return {
+        "seeds": len(runs),
+        "final_mean": float(last.mean()),
+        "final_std": float(last.std()),
+        "score_mean": float(scores.mean()),
+        "score_std": float(scores.std()),
+        "best_mean": float(np.mean([max(r.mean_returns) for r in runs])),
+        "mean_over_evals": float(np.mean([np.mean(r.mean_returns) for r in runs])),
+        "wall_s_mean": float(np.mean([r.wall_s for r in runs])),
+    }
+
+
+def print_table(rows: list[dict[str, Any]], columns: list[str], title: str = "") -> None:
+    """Print rows as an aligned text table (numbers with one decimal)."""
+    cells = [[f"{row[c]:.1f}" if isinstance(row[c], float) else str(row[c]) for c in columns] for row in rows]
+    widths = [max(len(c), *(len(r[i]) for r in cells)) for i, c in enumerate(columns)] if cells else [len(c) for c in columns]
+    if title:
+        print(f"\n{title}")
+    print("  ".join(c.rjust(w) for c, w in zip(columns, widths, strict=True)))
+    for r in cells:
+        print("  ".join(v.rjust(w) for v, w in zip(r, widths, strict=True)))
+
+
+# The statistics evaluated inside rliable's bootstrap. rliable's own ``metrics.aggregate_iqm`` and
+# ``metrics.probability_of_improvement`` call scipy once per replication, task and time step (~0.3 ms of argument
+# checking each): with 2000 replications that made the summary of a 6-algorithm grid take over a minute. These are
+# the same statistics in plain numpy (vectorised over time steps and tasks); the bootstrap itself
+# (``rly.get_interval_estimates``, arch's stratified bootstrap, percentile CIs) is rliable's, unchanged, and
+# tests/test_compare.py checks them against rliable's functions.
+
+
+def iqm(scores: np.ndarray, axis: int | None = None) -> np.ndarray:
+    """
+    Interquartile mean, exactly ``scipy.stats.trim_mean(scores, 0.25, axis)`` (rliable's ``aggregate_iqm`` is
+    ``axis=None``: over all runs and tasks).
+
+    :param scores: any array
+    :param axis: the axis to reduce (``None``: all of them)
+    """
+    if axis is None:
+        scores, axis = np.reshape(scores, -1), 0
+    values = np.sort(scores, axis=axis)
+    n = values.shape[axis]
+    cut = int(0.25 * n)
+    return np.mean(np.take(values, np.arange(cut, n - cut), axis=axis), axis=axis)
+
+
+def improvement_probability(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """
+    rliable's ``metrics.probability_of_improvement``: P(X > Y) + P(X = Y) / 2 on each task (the Mann-Whitney U
+    statistic over n_x n_y), averaged over tasks.
+
+    :param scores_x: (runs of X, tasks)
+    :param scores_y: (runs of Y, tasks)
+    """
+    x, y = scores_x[:, None, :], scores_y[None, :, :]
+    return float(np.mean((x > y).mean(axis=(0, 1)) + 0.5 * (x == y).mean(axis=(0, 1))))
+
+
+def interval_estimates(score_dict: dict[str, Any], func: Any, reps: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``rly.get_interval_estimates`` (95% stratified bootstrap, percentile) with a fixed seed, so that a rerun on
+    the same stored runs writes the same table."""
+    import warnings
+
+    from rliable import library as rly
+
+    with warnings.catch_warnings():  # arch deprecates the RandomState that rliable hands it
+        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+        return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=np.random.RandomState(0))  # type: ignore[return-value]
+
+
+def plot_curves(
+    panels: dict[str, dict[str, list[RunResult]]],
+    path: pathlib.Path,
+    ylabel: str = "IQM deterministic return",
+    reps: int = 2000,
+) -> pathlib.Path:
+    """
+    The learning-curve figure: one panel per key of ``panels`` (an env, say), one curve per label, the IQM over
+    the label's runs at each evaluation with its 95% stratified bootstrap CI (rliable's
+    ``plot_sample_efficiency_curve``). Runs of one label are cut to their shortest curve.
+
+    :param panels: panel title -> label -> runs
+    :param path: the PNG to write
+    :param ylabel: the y axis label
+    :param reps: bootstrap replications
+    :return: ``path``
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from rliable import plot_utils
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
+    for ax, (title, curves) in zip(axes[0], panels.items(), strict=True):
+        colors = {label: f"C{index}" for index, label in enumerate(curves)}
+        for label, runs in curves.items():
+            if not runs:
+                continue
+            length = min(len(r.mean_returns) for r in runs)
+            scores = np.array([r.mean_returns[:length] for r in runs])[:, None, :]  # (runs, 1 task, evaluations)
+            frames = np.array(runs[0].timesteps[:length])
+            point, interval = interval_estimates({label: scores}, lambda x: iqm(x.reshape(-1, x.shape[-1]), axis=0), reps)
+            plot_utils.plot_sample_efficiency_curve(
+                frames,
+                point,
+                interval,
+                algorithms=[label],
+                colors=colors,
+                xlabel=runs[0].unit,
+                ylabel=ylabel,
+                labelsize="medium",
+                ticklabelsize="small",
+                ax=ax,
+                marker="",
+            )
+            ax.lines[-1].set_label(f"{label} ({len(runs)} seeds)")
+        ax.set_title(title)
+        ax.legend(fontsize="small")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
