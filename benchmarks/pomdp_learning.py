@@ -2,26 +2,27 @@
 Learning benchmark on a MuJoCo POMDP: EPR with a history window against SB3 SAC on ``HopperNoVel-v5``
 (Hopper-v5 with the velocities masked out, see :mod:`sb3_epr.wrappers.pomdp`).
 
-Every run is evaluated deterministically every ``--eval-freq`` steps over ``--eval-episodes`` episodes with SB3's
-EvalCallback (EPR's ``predict`` carries the history window as its state, so EvalCallback works unchanged).
+Every run is evaluated with the shared protocol (:class:`benchmarks.protocol.EvalProtocol`: SB3's EvalCallback,
+deterministic, every ``--eval-freq`` steps over ``--eval-episodes`` episodes; EPR's ``predict`` carries the history
+window as its state, so EvalCallback works unchanged).
 Finished runs are stored in the JSON file and not recomputed, so a later call can add seeds
 (delete the file, or change ``--steps``/``--eval-*``, to start over). A run in progress is checkpointed after each
 evaluation (model, replay buffer and curve, in ``--checkpoint-dir``): a killed run resumes from its last evaluation
 (with a fresh env episode), and its curve so far is listed under ``partial`` in the JSON file.
 
-    python benchmarks/pomdp_learning.py --seeds 0          # one seed of every run (EPR L=4 and SAC)
-    python benchmarks/pomdp_learning.py --seeds 0 1 2      # add seeds 1 and 2
-    python benchmarks/pomdp_learning.py --runs epr_L4 --seeds 1
+    python -m benchmarks.pomdp_learning --seeds 0          # one seed of every run (EPR L=4 and SAC)
+    python -m benchmarks.pomdp_learning --seeds 0 1 2      # add seeds 1 and 2
+    python -m benchmarks.pomdp_learning --runs epr_L4 --seeds 1
 
 It prints a table (mean and std over seeds of the last evaluation, and of the best one) and writes
-``benchmarks/results/pomdp_learning.json`` and ``benchmarks/results/pomdp_learning.png``.
+``benchmarks/results/pomdp_learning.json`` (:class:`benchmarks.protocol.RunResult` records) and
+``benchmarks/results/pomdp_learning.png`` (IQM over seeds, 95% CI; unfinished runs are not drawn).
 """
 
 import argparse
 import json
 import pathlib
 import shutil
-import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -34,10 +35,18 @@ from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 import sb3_epr  # noqa: F401  (registers the NoVel-v5 envs)
+from benchmarks.protocol import (
+    EvalProtocol,
+    RunResult,
+    group_runs,
+    load_header,
+    load_results,
+    plot_curves,
+    print_table,
+    save_results,
+    seed_statistics,
+)
 from sb3_epr import EPR
-
-sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from learning import curve_of, deterministic_eval, final_statistics  # the shared evaluation protocol
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 CHECKPOINTS = pathlib.Path.home() / ".cache" / "sb3_epr" / "pomdp_learning"
@@ -116,7 +125,7 @@ def run_one(
     :param eval_freq: evaluate every ``eval_freq`` steps
     :param eval_episodes: episodes per evaluation
     :param checkpoint_dir: the run's checkpoint folder
-    :return: the evaluation curve and the wall time
+    :return: the run (evaluation curve, wall time, ``extra["resumed_at"]``)
     """
     config = {"steps": steps, "eval_freq": eval_freq, "eval_episodes": eval_episodes}
     env = make_vec_env(ENV_ID, n_envs=1, seed=seed)
@@ -127,8 +136,8 @@ def run_one(
     if state is not None and state["config"] != config:
         state = None
     wall_offset = 0.0 if state is None else state["wall_s"]
-    callback = deterministic_eval(
-        eval_env, eval_freq, eval_episodes, callback_after_eval=Checkpoint(checkpoint_dir, config, wall_offset)
+    callback = EvalProtocol(eval_freq, eval_episodes).callback(
+        eval_env, callback_after_eval=Checkpoint(checkpoint_dir, config, wall_offset)
     )
     remaining = steps
     if state is not None:
@@ -142,82 +151,75 @@ def run_one(
     model.learn(remaining, callback=callback, reset_num_timesteps=state is None)
     wall = wall_offset + time.perf_counter() - start
     shutil.rmtree(checkpoint_dir, ignore_errors=True)
-    return {
-        "run": name,
-        "env": ENV_ID,
-        "seed": seed,
-        **curve_of(callback),
-        "wall_s": wall,
-        "resumed_at": None if state is None else state["num_timesteps"],
-    }
+    return RunResult.from_callback(
+        callback,
+        algo=name,
+        env=ENV_ID,
+        seed=seed,
+        wall_s=wall,
+        extra={"resumed_at": None if state is None else state["num_timesteps"]},
+    )
 
 
-def partial_runs(checkpoints: pathlib.Path) -> dict[str, dict[str, Any]]:
-    """The curves so far of the runs that have a checkpoint (unfinished), keyed ``name@seed``."""
+def partial_runs(checkpoints: pathlib.Path) -> dict[str, RunResult]:
+    """
+    The curves so far of the runs that have a checkpoint (unfinished), keyed ``name@seed``.
+
+    :param checkpoints: the folder of the runs' checkpoint folders
+    :return: each unfinished run, ``extra["num_timesteps"]`` the steps it reached
+    """
     out = {}
     for state_file in sorted(checkpoints.glob("*/state.json")):
         state = json.loads(state_file.read_text())
-        out[state_file.parent.name] = {
-            "num_timesteps": state["num_timesteps"],
-            "timesteps": state["timesteps"],
-            "mean_returns": [float(np.mean(r)) for r in state["results"]],
-            "wall_s": state["wall_s"],
-            "config": state["config"],
-        }
+        name, seed = state_file.parent.name.rsplit("@", 1)
+        out[state_file.parent.name] = RunResult(
+            algo=name,
+            env=ENV_ID,
+            seed=int(seed),
+            timesteps=state["timesteps"],
+            mean_returns=[float(np.mean(r)) for r in state["results"]],
+            wall_s=state["wall_s"],
+            config=state["config"],
+            extra={"num_timesteps": state["num_timesteps"]},
+        )
     return out
 
 
-def summarize(results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+def summarize(results: dict[str, RunResult]) -> list[dict[str, Any]]:
     """
     :param results: finished runs, keyed ``name@seed``
-    :return: one row per run name: seeds, mean/std of the last evaluation, mean of the best, mean wall time
+    :return: one row per run name: seeds (the list), :func:`~benchmarks.protocol.seed_statistics` of its runs
     """
-    rows = []
-    for name in RUNS:
-        done = [r for r in results.values() if r["run"] == name]
-        if not done:
-            continue
-        rows.append({"run": name, "seeds": sorted(r["seed"] for r in done), **final_statistics(done)})
-    return rows
+    groups = group_runs(results.values())
+    return [
+        {"run": name, **seed_statistics(groups[name]), "seeds": sorted(r.seed for r in groups[name])}
+        for name in RUNS
+        if name in groups
+    ]
 
 
-def plot(results: dict[str, dict[str, Any]], path: pathlib.Path, partial: dict[str, dict[str, Any]] | None = None) -> None:
+def plot(results: dict[str, RunResult], path: pathlib.Path) -> None:
     """
-    Mean curve over seeds (min-max band) of every run name; unfinished runs dashed.
+    The learning curves of the finished runs (IQM over seeds, 95% CI).
 
     :param results: finished runs
     :param path: PNG file
-    :param partial: unfinished runs, keyed ``name@seed``
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for name in RUNS:
-        runs = [r for r in results.values() if r["run"] == name]
-        if not runs:
-            continue
-        length = min(len(r["mean_returns"]) for r in runs)
-        curves = np.array([r["mean_returns"][:length] for r in runs])
-        steps = runs[0]["timesteps"][:length]
-        ax.plot(steps, curves.mean(0), label=f"{name} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
-        ax.fill_between(steps, curves.min(0), curves.max(0), alpha=0.2)
-    for key, run in (partial or {}).items():
-        ax.plot(run["timesteps"], run["mean_returns"], linestyle="--", label=f"{key} (unfinished)")
-    ax.set_title(ENV_ID)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("mean deterministic return")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    groups = group_runs(results.values())
+    plot_curves({ENV_ID: {name: groups[name] for name in RUNS if name in groups}}, path)
 
 
-def write(path: pathlib.Path, results: dict[str, dict[str, Any]], partial: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """Write the summary, the finished runs and the unfinished ones (``partial``, not in the summary)."""
+def write(path: pathlib.Path, results: dict[str, RunResult], partial: dict[str, RunResult]) -> list[dict[str, Any]]:
+    """
+    Write the summary, the finished runs and the unfinished ones (``partial``, not in the summary).
+
+    :param path: the JSON file
+    :param results: finished runs
+    :param partial: unfinished runs
+    :return: the summary rows
+    """
     rows = summarize(results)
-    path.write_text(json.dumps({"env": ENV_ID, "summary": rows, "runs": results, "partial": partial}, indent=1))
+    save_results(path, results, rows, env=ENV_ID, partial={key: run.to_json() for key, run in partial.items()})
     return rows
 
 
@@ -233,13 +235,11 @@ def main() -> None:
     parser.add_argument("--checkpoint-dir", type=pathlib.Path, default=CHECKPOINTS)
     args = parser.parse_args()
     th.set_num_threads(args.threads)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    previous = json.loads(args.out.read_text()) if args.out.exists() else {}
-    results: dict[str, dict[str, Any]] = previous.get("runs", {})
+    results, _ = load_results(args.out)
     # unfinished runs of earlier calls without a checkpoint here (e.g. from another machine) are kept as they are
-    kept_partial: dict[str, dict[str, Any]] = previous.get("partial", {})
+    kept_partial = {key: RunResult.from_json(run) for key, run in load_header(args.out).get("partial", {}).items()}
 
-    def partial() -> dict[str, dict[str, Any]]:
+    def partial() -> dict[str, RunResult]:
         merged = {**kept_partial, **partial_runs(args.checkpoint_dir)}
         return {key: value for key, value in merged.items() if key not in results}
 
@@ -248,26 +248,24 @@ def main() -> None:
     for seed in args.seeds:
         for name in args.runs:
             key = f"{name}@{seed}"
-            if key in results and results[key].get("config") == config:
+            if key in results and results[key].config == config:
                 continue
             print(f"running {key} ...", flush=True)
             run = run_one(name, seed, args.steps, args.eval_freq, args.eval_episodes, args.checkpoint_dir / key)
-            results[key] = {**run, "config": config}
+            run.config = config
+            results[key] = run
             write(args.out, results, partial())
-            plot(results, args.out.with_suffix(".png"), partial())
+            plot(results, args.out.with_suffix(".png"))
     rows = write(args.out, results, partial())
     print(f"\n{ENV_ID}, {args.steps} steps, last / best of deterministic evaluations ({args.eval_episodes} episodes each)")
-    print(f"{'run':10s} {'seeds':>9s} {'final mean':>11s} {'final std':>10s} {'best mean':>10s} {'wall s':>8s}")
-    for row in rows:
-        seeds = ",".join(str(s) for s in row["seeds"])
-        print(
-            f"{row['run']:10s} {seeds:>9s} {row['final_mean']:11.1f} {row['final_std']:10.1f} "
-            f"{row['best_mean']:10.1f} {row['wall_s_mean']:8.0f}"
-        )
+    print_table(
+        [{**row, "seeds": ",".join(str(s) for s in row["seeds"])} for row in rows],
+        ["run", "seeds", "final_mean", "final_std", "score_mean", "best_mean", "wall_s_mean"],
+    )
     for key, run in partial().items():
-        print(f"unfinished: {key} at {run['num_timesteps']} steps, evaluations {run['mean_returns']}")
-    if results or partial():
-        plot(results, args.out.with_suffix(".png"), partial())
+        print(f"unfinished: {key} at {run.extra['num_timesteps']} steps, evaluations {run.mean_returns}")
+    if results:
+        plot(results, args.out.with_suffix(".png"))
         print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
 
 

@@ -17,6 +17,7 @@ import dataclasses
 import json
 import pathlib
 import tempfile
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -55,15 +56,59 @@ class EvalProtocol:
         )
 
     def evaluate(self, model: Any, env: Any) -> tuple[float, float]:
-        """One evaluation of this protocol by hand: mean and std of the deterministic return."""
+        """
+        One evaluation of this protocol by hand: mean and std of the deterministic return.
+
+        :param model: anything with SB3's ``predict``
+        :param env: the evaluation env (a gymnasium env or a VecEnv; its RNG goes on from one evaluation to the next)
+        :return: mean and std over ``eval_episodes`` episodes
+        """
         return evaluate(model, env, self.eval_episodes)
 
+    def learn_and_evaluate(
+        self,
+        learn: Callable[[int], Any],
+        model: Any,
+        env: Any,
+        total: int,
+        on_eval: Callable[[int, float, float], Any] | None = None,
+    ) -> tuple[list[int], list[float], list[float]]:
+        """
+        This protocol where a script drives the training itself (offline gradient steps, or ``learn()`` called
+        in chunks): ``learn(eval_freq)``, then one evaluation, until ``total`` steps are done.
+
+        :param learn: trains the model for the given number of steps (it must continue, not restart, the run)
+        :param model: the model to evaluate
+        :param env: the evaluation env
+        :param total: the steps of the run (the last evaluation is at the last multiple of ``eval_freq``)
+        :param on_eval: called after each evaluation with the steps done, the mean and the std
+        :return: the steps of each evaluation, the mean and the std of its return
+        """
+        timesteps, means, stds = [], [], []
+        for done in range(self.eval_freq, total + 1, self.eval_freq):
+            learn(self.eval_freq)
+            mean, std = self.evaluate(model, env)
+            timesteps.append(done)
+            means.append(mean)
+            stds.append(std)
+            if on_eval is not None:
+                on_eval(done, mean, std)
+        return timesteps, means, stds
+
     def as_dict(self) -> dict[str, int]:
+        """The protocol's settings (``eval_freq``, ``eval_episodes``, ``final_evals``)."""
         return dataclasses.asdict(self)
 
 
 def evaluate(model: Any, env: Any, n_episodes: int) -> tuple[float, float]:
-    """Mean and std of the deterministic return over ``n_episodes`` (SB3's ``evaluate_policy``, with the state)."""
+    """
+    Mean and std of the deterministic return over ``n_episodes`` (SB3's ``evaluate_policy``, with the state).
+
+    :param model: anything with SB3's ``predict``
+    :param env: the evaluation env
+    :param n_episodes: episodes to run
+    :return: mean and std of the episode returns
+    """
     from stable_baselines3.common.evaluation import evaluate_policy
 
     mean, std = evaluate_policy(model, env, n_eval_episodes=n_episodes, deterministic=True)
@@ -97,21 +142,37 @@ class RunResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def score(self, final_evals: int = FINAL_EVALS) -> float:
-        """The mean return over the last ``final_evals`` evaluations."""
+        """
+        The mean return over the last ``final_evals`` evaluations.
+
+        :param final_evals: evaluations averaged
+        """
         return final_score(self.mean_returns, final_evals)
 
     @classmethod
     def from_callback(cls, callback: Any, **kwargs: Any) -> "RunResult":
-        """The curve an ``EvalCallback`` recorded."""
+        """
+        The curve an ``EvalCallback`` recorded.
+
+        :param callback: SB3's ``EvalCallback`` after training
+        :param kwargs: the other fields of :class:`RunResult`
+        """
         returns = np.asarray(callback.evaluations_results).mean(axis=1)
         timesteps = [int(t) for t in callback.evaluations_timesteps]
         return cls(timesteps=timesteps, mean_returns=[float(r) for r in returns], **kwargs)
 
     def to_json(self) -> dict[str, Any]:
+        """The JSON form (a dict of the fields)."""
         return dataclasses.asdict(self)
 
     @classmethod
     def from_json(cls, record: dict[str, Any]) -> "RunResult":
+        """
+        The run of a JSON record written by :meth:`to_json`.
+
+        :param record: the record
+        :raises ValueError: if it has keys that are not fields (an older schema: see ``benchmarks.convert_results``)
+        """
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(record) - names
         if unknown:
@@ -119,21 +180,59 @@ class RunResult:
         return cls(**record)
 
 
+def is_run_record(record: Any) -> bool:
+    """
+    Whether ``record`` is the JSON form of a :class:`RunResult`.
+
+    :param record: anything read from JSON
+    """
+    names = {f.name for f in dataclasses.fields(RunResult)}
+    return isinstance(record, dict) and set(record) == names
+
+
 def final_score(mean_returns: list[float] | np.ndarray, final_evals: int = FINAL_EVALS) -> float:
-    """A run's score: its mean return over its last ``final_evals`` evaluations."""
+    """
+    A run's score: its mean return over its last ``final_evals`` evaluations.
+
+    :param mean_returns: the run's evaluations
+    :param final_evals: how many of the last ones are averaged
+    """
     return float(np.mean(np.asarray(mean_returns)[-final_evals:]))
 
 
 def load_results(path: pathlib.Path) -> tuple[dict[str, RunResult], Any]:
-    """The runs and the summary of a result file (empty when the file does not exist)."""
+    """
+    The runs and the summary of a result file (empty when the file does not exist).
+
+    :param path: a result file in this schema (``python -m benchmarks.convert_results`` converts older ones)
+    :return: run key -> run, and the file's summary (None if it has none)
+    """
     if not path.exists():
         return {}, None
     data = json.loads(path.read_text())
     return {key: RunResult.from_json(record) for key, record in data["runs"].items()}, data.get("summary")
 
 
+def load_header(path: pathlib.Path) -> dict[str, Any]:
+    """
+    The other keys of a result file (the script's settings...), empty when the file does not exist.
+
+    :param path: a result file
+    """
+    if not path.exists():
+        return {}
+    return {key: value for key, value in json.loads(path.read_text()).items() if key not in ("summary", "runs")}
+
+
 def save_results(path: pathlib.Path, runs: dict[str, RunResult], summary: Any, **header: Any) -> None:
-    """Write a result file (``header`` keys first, e.g. the script's settings); written whole, then renamed."""
+    """
+    Write a result file (``header`` keys first, e.g. the script's settings); written whole, then renamed.
+
+    :param path: the JSON file
+    :param runs: run key -> run
+    :param summary: the script's summary of the runs
+    :param header: other top-level keys
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     data = {**header, "summary": summary, "runs": {key: run.to_json() for key, run in runs.items()}}
     temporary = path.with_suffix(path.suffix + ".tmp")
@@ -141,9 +240,27 @@ def save_results(path: pathlib.Path, runs: dict[str, RunResult], summary: Any, *
     temporary.replace(path)
 
 
+def group_runs(runs: Iterable[RunResult]) -> dict[str, list[RunResult]]:
+    """
+    The runs of each algorithm (configuration), in the order of first appearance.
+
+    :param runs: runs
+    :return: ``algo`` -> its runs
+    """
+    groups: dict[str, list[RunResult]] = {}
+    for run in runs:
+        groups.setdefault(run.algo, []).append(run)
+    return groups
+
+
 def seed_statistics(runs: list[RunResult], final_evals: int = FINAL_EVALS) -> dict[str, float]:
-    """Over the seeds of one configuration: mean/std of the last evaluation, of the score, mean of the best one,
-    mean over all evaluations (learning speed), and the mean wall time."""
+    """
+    Over the seeds of one configuration: mean/std of the last evaluation, of the score, mean of the best one,
+    mean over all evaluations (learning speed), and the mean wall time.
+
+    :param runs: the runs of one configuration (one per seed)
+    :param final_evals: evaluations averaged into a run's score
+    """
     last = np.array([r.mean_returns[-1] for r in runs])
     scores = np.array([r.score(final_evals) for r in runs])
     return {
@@ -159,7 +276,13 @@ def seed_statistics(runs: list[RunResult], final_evals: int = FINAL_EVALS) -> di
 
 
 def print_table(rows: list[dict[str, Any]], columns: list[str], title: str = "") -> None:
-    """Print rows as an aligned text table (numbers with one decimal)."""
+    """
+    Print rows as an aligned text table (numbers with one decimal).
+
+    :param rows: one dict per row
+    :param columns: the keys to print, in order
+    :param title: printed above the table
+    """
     cells = [[f"{row[c]:.1f}" if isinstance(row[c], float) else str(row[c]) for c in columns] for row in rows]
     widths = [max(len(c), *(len(r[i]) for r in cells)) for i, c in enumerate(columns)] if cells else [len(c) for c in columns]
     if title:
@@ -206,8 +329,15 @@ def improvement_probability(scores_x: np.ndarray, scores_y: np.ndarray) -> float
 
 
 def interval_estimates(score_dict: dict[str, Any], func: Any, reps: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``rly.get_interval_estimates`` (95% stratified bootstrap, percentile) with a fixed seed, so that a rerun on
-    the same stored runs writes the same table."""
+    """
+    ``rly.get_interval_estimates`` (95% stratified bootstrap, percentile) with a fixed seed, so that a rerun on
+    the same stored runs writes the same table.
+
+    :param score_dict: name -> scores, (runs, tasks) or (runs, tasks, time steps)
+    :param func: the statistic: scores -> a 1-D array
+    :param reps: bootstrap replications
+    :return: point estimates and (2, ...) intervals, by name
+    """
     import warnings
 
     from rliable import library as rly
@@ -222,6 +352,7 @@ def plot_curves(
     path: pathlib.Path,
     ylabel: str = "IQM deterministic return",
     reps: int = 2000,
+    references: dict[str, float] | None = None,
 ) -> pathlib.Path:
     """
     The learning-curve figure: one panel per key of ``panels`` (an env, say), one curve per label, the IQM over
@@ -232,6 +363,8 @@ def plot_curves(
     :param path: the PNG to write
     :param ylabel: the y axis label
     :param reps: bootstrap replications
+    :param references: label -> a return drawn as a dashed horizontal line on every panel (a goal, the behaviour
+        policy's return)
     :return: ``path``
     """
     import matplotlib
@@ -263,7 +396,9 @@ def plot_curves(
                 ax=ax,
                 marker="",
             )
-            ax.lines[-1].set_label(f"{label} ({len(runs)} seeds)")
+            ax.lines[-1].set_label(f"{label} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+        for index, (label, value) in enumerate((references or {}).items()):
+            ax.axhline(value, ls="--", color="gray", alpha=1.0 - 0.3 * index, label=label)
         ax.set_title(title)
         ax.legend(fontsize="small")
     fig.tight_layout()
