@@ -1,23 +1,26 @@
 """
 Exploration benchmark: EPR with and without the elliptical bonus (UCB, eq. 19) on MountainCarContinuous-v0.
 
-Prints a table, writes ``benchmarks/results/exploration.json`` (after every run, so a partial grid is kept) and
-``benchmarks/results/exploration.png`` (learning curves).
+Every run is evaluated with the shared protocol (:class:`benchmarks.protocol.EvalProtocol`: deterministic, every
+``--eval-every`` steps over ``--eval-episodes`` episodes; the run is trained in chunks of ``--eval-every`` steps).
+Prints a table, writes ``benchmarks/results/exploration.json`` (:class:`benchmarks.protocol.RunResult` records,
+after every run, so a partial grid is kept) and ``benchmarks/results/exploration.png`` (learning curves, IQM over
+seeds with 95% CIs).
 
-    .venv/bin/python benchmarks/exploration.py --steps 50000 --seeds 0 1 2
+    python -m benchmarks.exploration --steps 50000 --seeds 0 1 2
 """
 
 import argparse
-import json
 import pathlib
 import time
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3.common.evaluation import evaluate_policy
 
 import sb3_epr  # noqa: F401  (registers the DMC ids)
+from benchmarks.protocol import EvalProtocol, RunResult, group_runs, plot_curves, save_results, seed_statistics
 from sb3_epr import EPR
 
 RESULTS = pathlib.Path(__file__).parent / "results"
@@ -44,24 +47,77 @@ def make_env(env_id: str) -> gym.Env:
     return env
 
 
-def run(env_id: str, seed: int, bonus_coef: float, steps: int, eval_every: int, eval_episodes: int) -> dict:
+def run(env_id: str, seed: int, bonus_coef: float, steps: int, eval_every: int, eval_episodes: int) -> RunResult:
+    """
+    One run: EPR trained in chunks of ``eval_every`` steps, each followed by one evaluation of the shared protocol.
+
+    :param env_id: the env
+    :param seed: seed of the algorithm (the eval env is reset once with ``1000 + seed``)
+    :param bonus_coef: beta (0: no bonus)
+    :param steps: env steps
+    :param eval_every: steps between two evaluations
+    :param eval_episodes: episodes per evaluation
+    :return: the run; ``extra`` holds each evaluation's std and the best training return so far
+    """
     model = EPR("MlpPolicy", make_env(env_id), seed=seed, bonus_coef=bonus_coef, **CONFIG)
     eval_env = make_env(env_id)
     eval_env.reset(seed=1000 + seed)
-    curve, start = [], time.perf_counter()
-    for done in range(eval_every, steps + 1, eval_every):
-        model.learn(eval_every, reset_num_timesteps=False)
-        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=eval_episodes, deterministic=True)
+    best_train: list[float | None] = []
+
+    def on_eval(done: int, mean: float, std: float) -> None:
         train_returns = [info["r"] for info in model.ep_info_buffer]
-        curve.append(dict(steps=done, eval_return=float(mean), eval_std=float(std),
-                          best_train_return=float(max(train_returns)) if train_returns else None))
+        best_train.append(float(max(train_returns)) if train_returns else None)
         print(f"  {env_id} seed={seed} beta={bonus_coef} steps={done} eval={mean:.1f}", flush=True)
-    return dict(env=env_id, seed=seed, bonus_coef=bonus_coef, curve=curve, seconds=time.perf_counter() - start,
-                final_eval=curve[-1]["eval_return"], best_eval=max(p["eval_return"] for p in curve))
+
+    start = time.perf_counter()
+    timesteps, means, stds = EvalProtocol(eval_every, eval_episodes).learn_and_evaluate(
+        lambda n: model.learn(n, reset_num_timesteps=False), model, eval_env, steps, on_eval
+    )
+    return RunResult(
+        algo=setting(bonus_coef),
+        env=env_id,
+        seed=seed,
+        timesteps=timesteps,
+        mean_returns=means,
+        wall_s=time.perf_counter() - start,
+        config={"bonus_coef": bonus_coef, "steps": steps, "eval_every": eval_every, "eval_episodes": eval_episodes},
+        extra={"eval_std": stds, "best_train_return": best_train},
+    )
+
+
+def setting(bonus_coef: float) -> str:
+    """
+    The name of a setting in tables, plots and run keys.
+
+    :param bonus_coef: beta
+    """
+    return f"beta={bonus_coef:g}"
+
+
+def summarize(runs: dict[str, RunResult], goal: float) -> list[dict[str, Any]]:
+    """
+    One row per setting: the seeds that reached the goal (best evaluation above ``goal``), and
+    :func:`~benchmarks.protocol.seed_statistics` of its runs.
+
+    :param runs: the runs, keyed ``beta=B@seed``
+    :param goal: the return that counts as reaching the goal
+    """
+    rows = []
+    for name, group in group_runs(runs.values()).items():
+        rows.append(
+            {
+                "setting": name,
+                "bonus_coef": group[0].config["bonus_coef"],
+                "goal": goal,
+                "reached_goal": sum(max(r.mean_returns) > goal for r in group),
+                **seed_statistics(group),
+            }
+        )
+    return rows
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="MountainCarContinuous-v0")
     parser.add_argument("--steps", type=int, default=50_000)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -76,42 +132,24 @@ def main() -> None:
     CONFIG["train_freq"] = args.train_freq
     th.set_num_threads(1)
     out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    runs = []
+    runs: dict[str, RunResult] = {}
+    config = {**CONFIG, "env": args.env, "steps": args.steps, "goal": args.goal}
     for seed in args.seeds:
         for beta in (args.bonus_coef, 0.0) if args.only_beta is None else (args.only_beta,):
-            runs.append(run(args.env, seed, beta, args.steps, args.eval_every, args.eval_episodes))
-            summary = dict(config={**CONFIG, "env": args.env, "steps": args.steps, "goal": args.goal}, runs=runs)
-            out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+            runs[f"{setting(beta)}@{seed}"] = run(args.env, seed, beta, args.steps, args.eval_every, args.eval_episodes)
+            save_results(out.with_suffix(".json"), runs, summarize(runs, args.goal), config=config)
 
     print(f"\n{'setting':<14}{'seed':>5}{'final eval':>12}{'best eval':>11}{'reached goal':>14}{'minutes':>9}")
-    for r in runs:
-        name = f"beta={r['bonus_coef']:g}"
-        print(f"{name:<14}{r['seed']:>5}{r['final_eval']:>12.1f}{r['best_eval']:>11.1f}"
-              f"{r['best_eval'] > args.goal!s:>14}{r['seconds'] / 60:>9.1f}")
-    for beta in (args.bonus_coef, 0.0):
-        hits = sum(r["best_eval"] > args.goal for r in runs if r["bonus_coef"] == beta)
-        n = sum(r["bonus_coef"] == beta for r in runs)
-        print(f"beta={beta:g}: goal (eval return > {args.goal:g}) reached in {hits}/{n} seeds")
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for r in runs:
-        xs = [p["steps"] for p in r["curve"]]
-        ys = [p["eval_return"] for p in r["curve"]]
-        ax.plot(xs, ys, color="C0" if r["bonus_coef"] else "C1", alpha=0.8,
-                label=f"beta={r['bonus_coef']:g}" if r["seed"] == runs[0]["seed"] else None)
-    ax.axhline(args.goal, ls="--", color="gray")
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("eval return (deterministic)")
-    ax.set_title(f"EPR on {args.env}: bonus vs none, seeds {args.seeds}")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out.with_suffix(".png"), dpi=100)
+    for r in runs.values():
+        best = max(r.mean_returns)
+        print(f"{r.algo:<14}{r.seed:>5}{r.mean_returns[-1]:>12.1f}{best:>11.1f}{best > args.goal!s:>14}{r.wall_s / 60:>9.1f}")
+    for row in summarize(runs, args.goal):
+        print(f"{row['setting']}: goal (eval return > {args.goal:g}) reached in {row['reached_goal']}/{row['seeds']} seeds")
+    plot_curves(
+        {f"EPR on {args.env}, seeds {args.seeds}": group_runs(runs.values())},
+        out.with_suffix(".png"),
+        references={f"goal {args.goal:g}": args.goal},
+    )
 
 
 if __name__ == "__main__":

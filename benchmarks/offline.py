@@ -8,13 +8,15 @@ Offline benchmark: EPR with the LCB (bonus subtracted) against EPR without pessi
    (beta = 0: no pessimism) and per seed; the final policy is evaluated deterministically over
    ``--eval-episodes`` episodes (the env is only stepped for that, never for training).
 
-Prints a table, writes ``benchmarks/results/offline.json`` (after every run) and ``offline.png``.
+Every run is evaluated with the shared protocol (:class:`benchmarks.protocol.EvalProtocol`: deterministic, every
+``--eval-every`` gradient steps over ``--eval-episodes`` episodes). Prints a table, writes
+``benchmarks/results/offline.json`` (:class:`benchmarks.protocol.RunResult` records, ``unit="gradient steps"``,
+after every run) and ``offline.png`` (IQM over seeds, 95% CIs).
 
-    .venv/bin/python benchmarks/offline.py
+    python -m benchmarks.offline
 """
 
 import argparse
-import json
 import os
 import pathlib
 import tempfile
@@ -24,9 +26,9 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
-from stable_baselines3.common.evaluation import evaluate_policy
 from torch.nn import functional as F
 
+from benchmarks.protocol import EvalProtocol, RunResult, group_runs, plot_curves, save_results, seed_statistics
 from sb3_epr import EPR
 
 RESULTS = pathlib.Path(__file__).parent / "results"
@@ -103,30 +105,94 @@ class BehaviourCloning:
 
 
 def behaviour_cloning_run(dataset: object, seed: int, args: argparse.Namespace) -> dict:
+    """
+    Behaviour cloning's final policy, evaluated once with the shared protocol.
+
+    :param dataset: the Minari dataset
+    :param seed: the seed of the regression (the eval env is reset once with ``2000 + seed``)
+    :param args: the command-line arguments (``eval_episodes``)
+    :return: ``seed``, ``final_eval``, ``eval_std``
+    """
     eval_env = gym.make(ENV_ID)
     eval_env.reset(seed=2000 + seed)
-    mean, std = evaluate_policy(BehaviourCloning(dataset, seed), eval_env, n_eval_episodes=args.eval_episodes)
+    mean, std = EvalProtocol(args.eval_every, args.eval_episodes).evaluate(BehaviourCloning(dataset, seed), eval_env)
     print(f"  behaviour cloning seed={seed} eval={mean:.1f}", flush=True)
     return dict(seed=seed, final_eval=float(mean), eval_std=float(std))
 
 
-def offline_run(dataset: object, beta: float, seed: int, args: argparse.Namespace) -> dict:
+def setting(beta: float) -> str:
+    """
+    The name of a beta in run keys and plots.
+
+    :param beta: the LCB's beta (0: no pessimism)
+    """
+    return f"beta={beta:g}"
+
+
+def offline_run(dataset: object, beta: float, seed: int, args: argparse.Namespace) -> RunResult:
+    """
+    EPR trained offline, evaluated with the shared protocol every ``--eval-every`` gradient steps.
+
+    :param dataset: the Minari dataset
+    :param beta: the LCB's beta (0: no pessimism)
+    :param seed: the seed of EPR (the eval env is reset once with ``2000 + seed``)
+    :param args: the command-line arguments
+    :return: the run, its ``timesteps`` in gradient steps; ``extra["eval_std"]`` each evaluation's std
+    """
     model = EPR("MlpPolicy", ENV_ID, seed=seed, bonus_coef=beta, bonus_ridge=args.ridge,
                 bonus_refresh_interval=args.refresh_interval)
     eval_env = gym.make(ENV_ID)
     eval_env.reset(seed=2000 + seed)
-    curve, start = [], time.perf_counter()
-    for done in range(args.eval_every, args.gradient_steps + 1, args.eval_every):
-        model.learn_offline(dataset, gradient_steps=args.eval_every, reset_num_timesteps=False, log_interval=0)
-        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
-        curve.append(dict(gradient_steps=done, eval_return=float(mean), eval_std=float(std)))
+
+    def learn(gradient_steps: int) -> None:
+        model.learn_offline(dataset, gradient_steps=gradient_steps, reset_num_timesteps=False, log_interval=0)
+
+    def on_eval(done: int, mean: float, std: float) -> None:
         print(f"  beta={beta:g} seed={seed} updates={done} eval={mean:.1f}", flush=True)
-    return dict(beta=beta, seed=seed, curve=curve, final_eval=curve[-1]["eval_return"],
-                seconds=time.perf_counter() - start)
+
+    start = time.perf_counter()
+    timesteps, means, stds = EvalProtocol(args.eval_every, args.eval_episodes).learn_and_evaluate(
+        learn, model, eval_env, args.gradient_steps, on_eval
+    )
+    keys = ("gradient_steps", "eval_every", "eval_episodes", "ridge", "refresh_interval")
+    config = {key: getattr(args, key) for key in keys}
+    return RunResult(algo=setting(beta), env=ENV_ID, seed=seed, timesteps=timesteps, mean_returns=means,
+                     wall_s=time.perf_counter() - start, config={"beta": beta, **config}, unit="gradient steps",
+                     extra={"eval_std": stds})
+
+
+def policy_name(beta: float) -> str:
+    """
+    The name of a beta in the table.
+
+    :param beta: the LCB's beta
+    """
+    return "EPR, no pessimism" if beta == 0 else f"EPR-LCB, beta={beta:g}"
+
+
+def summarize(runs: dict[str, RunResult], behaviour: dict, cloning: list[dict]) -> list[dict]:
+    """
+    The table: the behaviour policy, behaviour cloning, then each beta (its last evaluation, mean and std over the
+    seeds, and :func:`~benchmarks.protocol.seed_statistics`).
+
+    :param runs: the offline runs, keyed ``beta=B@seed``
+    :param behaviour: the behaviour policy's returns (``mean``, ``std``)
+    :param cloning: behaviour cloning's result per seed
+    :return: one row per policy
+    """
+    rows: list[dict] = [{"policy": "behaviour (SAC)", "final_mean": behaviour["mean"], "final_std": behaviour["std"]}]
+    if cloning:
+        finals = [r["final_eval"] for r in cloning]
+        rows.append({"policy": "behaviour cloning (ref.)", "final_mean": float(np.mean(finals)),
+                     "final_std": float(np.std(finals)), "per_seed": finals})
+    for group in group_runs(runs.values()).values():
+        rows.append({"policy": policy_name(group[0].config["beta"]), "beta": group[0].config["beta"],
+                     **seed_statistics(group), "per_seed": [r.mean_returns[-1] for r in group]})
+    return rows
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--behaviour-steps", type=int, default=4000)
     parser.add_argument("--episodes", type=int, default=50, help="episodes of 200 steps in the dataset")
     parser.add_argument("--behaviour-noise", type=float, default=None,
@@ -157,44 +223,25 @@ def main() -> None:
     print(f"behaviour policy: {behaviour['mean']:.1f} +- {behaviour['std']:.1f} over {len(behaviour_returns)} episodes")
     if args.random_episodes:
         print(f"  of which SAC episodes {behaviour['sac_mean']:.1f}, random-action episodes {behaviour['random_mean']:.1f}")
-    runs: list[dict] = []
+    runs: dict[str, RunResult] = {}
     cloning = [behaviour_cloning_run(dataset, seed, args) for seed in args.seeds]
     for seed in args.seeds:
         for beta in args.betas:
-            runs.append(offline_run(dataset, beta, seed, args))
-            out.with_suffix(".json").write_text(json.dumps(
-                dict(args=vars(args), behaviour=behaviour, behaviour_cloning=cloning, runs=runs), indent=1))
+            runs[f"{setting(beta)}@{seed}"] = offline_run(dataset, beta, seed, args)
+            save_results(out.with_suffix(".json"), runs, summarize(runs, behaviour, cloning), args=vars(args),
+                         behaviour=behaviour, behaviour_cloning=cloning)
 
     print(f"\n{'policy':<28}{'final eval (mean +- std over seeds)':>38}{'per seed':>30}")
-    print(f"{'behaviour (SAC)':<28}{behaviour['mean']:>29.1f} +- {behaviour['std']:<6.1f}")
-    rows = [("behaviour cloning (ref.)", [r["final_eval"] for r in cloning])]
-    for beta in args.betas:
-        name = "EPR, no pessimism" if beta == 0 else f"EPR-LCB, beta={beta:g}"
-        rows.append((name, [r["final_eval"] for r in runs if r["beta"] == beta]))
-    for name, finals in rows:
-        per_seed = " ".join(f"{x:.0f}" for x in finals)
-        print(f"{name:<28}{np.mean(finals):>29.1f} +- {np.std(finals):<6.1f}{per_seed:>30}")
+    for row in summarize(runs, behaviour, cloning):
+        per_seed = " ".join(f"{x:.0f}" for x in row.get("per_seed", []))
+        print(f"{row['policy']:<28}{row['final_mean']:>29.1f} +- {row['final_std']:<6.1f}{per_seed:>30}")
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for index, beta in enumerate(args.betas):
-        curves = [r["curve"] for r in runs if r["beta"] == beta]
-        xs = [p["gradient_steps"] for p in curves[0]]
-        ys = np.array([[p["eval_return"] for p in c] for c in curves])
-        label = "no pessimism" if beta == 0 else f"LCB beta={beta:g}"
-        ax.plot(xs, ys.mean(0), color=f"C{index}", label=label)
-        ax.fill_between(xs, ys.min(0), ys.max(0), color=f"C{index}", alpha=0.2)
-    ax.axhline(behaviour["mean"], ls="--", color="gray", label="behaviour policy")
-    ax.set_xlabel("gradient steps (offline)")
-    ax.set_ylabel("eval return (deterministic)")
-    ax.set_title(f"Offline EPR on {ENV_ID}, {len(args.seeds)} seeds (min-max band)")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out.with_suffix(".png"), dpi=100)
+    plot_curves(
+        {f"Offline EPR on {ENV_ID}": {("no pessimism" if r[0].config["beta"] == 0 else f"LCB {name}"): r
+                                      for name, r in group_runs(runs.values()).items()}},
+        out.with_suffix(".png"),
+        references={"behaviour policy": behaviour["mean"]},
+    )
 
 
 if __name__ == "__main__":
