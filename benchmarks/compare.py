@@ -1,10 +1,10 @@
 """
 Benchmark grid: algorithms x envs x seeds on Ray, every run an rl-zoo3 training run, summarised with rliable.
 
-    python benchmarks/compare.py                                         # the default (small, CPU) grid
-    python benchmarks/compare.py --envs HalfCheetahNoVel-v5 --steps 200000 --seeds 0 1 2 3 \\
+    python -m benchmarks.compare                                         # the default (small, CPU) grid
+    python -m benchmarks.compare --envs HalfCheetahNoVel-v5 --steps 200000 --seeds 0 1 2 3 \\
         --eval-freq 5000 --eval-episodes 10 --epr-config zoo_configs/epr_paper.yml --gpus-per-run 0.25
-    python benchmarks/compare.py --address auto                          # on a running Ray cluster
+    python -m benchmarks.compare --address auto                          # on a running Ray cluster
 
 Algorithms (``--algos``): EPR (``zoo_configs/epr.yml``); SB3 SAC; sb3-contrib TQC and CrossQ; SAC on rl-zoo3's
 ``HistoryWrapper`` (the paper's "MLP history" baseline) and sb3-contrib RecurrentPPO, both on POMDP ids only
@@ -16,8 +16,9 @@ executed inside a Ray task (one CPU each, ``--gpus-per-run`` GPUs): the evaluati
 EvalCallback, deterministic, every N steps over K episodes, identical for every algorithm. ``ray.init()`` starts a
 local Ray instance (``--num-cpus`` parallel runs) unless ``--address`` names a cluster (or ``RAY_ADDRESS`` is set).
 
-A finished run is stored as ``<out>/runs/<algo>__<env>__<seed>.json`` and is not recomputed (same steps and
-protocol); an interrupted run starts over. The summary uses rliable: for each (env, algorithm) the IQM of the
+A finished run is stored as ``<out>/runs/<algo>__<env>__<seed>.json`` (a :class:`benchmarks.protocol.RunResult`
+record, ``config`` the settings it must match) and is not recomputed (same steps and protocol); an interrupted run
+starts over. The summary uses rliable: for each (env, algorithm) the IQM of the
 seeds' scores with a 95% stratified bootstrap confidence interval; the aggregate IQM, median, mean and optimality
 gap over envs of min-max normalised scores; and the probability of improvement of EPR over each peer on their
 shared envs. A run's score is its mean deterministic return over its last ``--final-evals`` evaluations (the paper
@@ -38,6 +39,16 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from benchmarks.protocol import (
+    RunResult,
+    final_score,
+    improvement_probability,
+    interval_estimates,
+    iqm,
+    is_run_record,
+    plot_curves,
+)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "compare"
@@ -160,9 +171,41 @@ def protocol(spec: dict[str, Any]) -> dict[str, Any]:
     return {key: spec.get(key) for key in keys}
 
 
+def run_result(record: dict[str, Any]) -> RunResult:
+    """
+    The :class:`~benchmarks.protocol.RunResult` of what :func:`run_one` returns (also the schema of the run files
+    written before RunResult): ``config`` is the run's :func:`protocol`, the rest of the spec and the host go to
+    ``extra``.
+
+    :param record: the spec plus ``timesteps``, ``mean_returns``, ``wall_s`` and ``host``
+    """
+    curve = ("algo", "env", "seed", "timesteps", "mean_returns", "wall_s")
+    extra = {key: value for key, value in record.items() if key not in curve and key not in protocol(record)}
+    return RunResult(
+        algo=record["algo"],
+        env=record["env"],
+        seed=record["seed"],
+        timesteps=record["timesteps"],
+        mean_returns=record["mean_returns"],
+        wall_s=record["wall_s"],
+        config=protocol(record),
+        extra=extra,
+    )
+
+
+def load_run(path: pathlib.Path) -> RunResult:
+    """
+    A stored run file (a RunResult record, or a record in the schema before it).
+
+    :param path: ``<out>/runs/<key>.json``
+    """
+    record = json.loads(path.read_text())
+    return RunResult.from_json(record) if is_run_record(record) else run_result(record)
+
+
 def run_grid(
     specs: list[dict[str, Any]], out: pathlib.Path, args: argparse.Namespace, timings: dict[str, float] | None = None
-) -> dict[str, dict[str, Any]]:
+) -> dict[str, RunResult]:
     """
     Run the missing runs of ``specs`` on Ray and return every run's result (stored and new).
 
@@ -175,14 +218,14 @@ def run_grid(
     """
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
-    results: dict[str, dict[str, Any]] = {}
+    results: dict[str, RunResult] = {}
     todo = []
     for spec in specs:
         key = run_key(spec["algo"], spec["env"], spec["seed"])
         path = runs_dir / f"{key}.json"
         if path.exists():
-            stored = json.loads(path.read_text())
-            if protocol(stored) == protocol(spec):
+            stored = load_run(path)
+            if stored.config == protocol(spec):
                 results[key] = stored
                 continue
         todo.append(spec)
@@ -220,72 +263,19 @@ def run_grid(
             spec = pending.pop(done[0])
             key = run_key(spec["algo"], spec["env"], spec["seed"])
             try:
-                result = ray.get(done[0])
+                result = run_result(ray.get(done[0]))
             except Exception as error:  # a failed run is reported, the others go on
                 print(f"FAILED {key}: {error}", flush=True)
                 continue
-            (runs_dir / f"{key}.json").write_text(json.dumps(result, indent=1))
+            (runs_dir / f"{key}.json").write_text(json.dumps(result.to_json(), indent=1))
             results[key] = result
-            print(f"done {key}: final {result['mean_returns'][-1]:.1f} in {result['wall_s']:.0f} s", flush=True)
+            print(f"done {key}: final {result.mean_returns[-1]:.1f} in {result.wall_s:.0f} s", flush=True)
         timings["runs_s"] = time.perf_counter() - start
     finally:
         start = time.perf_counter()
         ray.shutdown()
         timings["ray_shutdown_s"] = time.perf_counter() - start
     return results
-
-
-def final_score(result: dict[str, Any], final_evals: int) -> float:
-    """A run's score: its mean return over its last ``final_evals`` evaluations."""
-    return float(np.mean(result["mean_returns"][-final_evals:]))
-
-
-# The statistics evaluated inside rliable's bootstrap. rliable's own ``metrics.aggregate_iqm`` and
-# ``metrics.probability_of_improvement`` call scipy once per replication, task and time step (~0.3 ms of argument
-# checking each): with 2000 replications that made the summary of a 6-algorithm grid take over a minute. These are
-# the same statistics in plain numpy (vectorised over time steps and tasks); the bootstrap itself
-# (``rly.get_interval_estimates``, arch's stratified bootstrap, percentile CIs) is rliable's, unchanged, and
-# tests/test_compare.py checks them against rliable's functions.
-
-
-def iqm(scores: np.ndarray, axis: int | None = None) -> np.ndarray:
-    """
-    Interquartile mean, exactly ``scipy.stats.trim_mean(scores, 0.25, axis)`` (rliable's ``aggregate_iqm`` is
-    ``axis=None``: over all runs and tasks).
-
-    :param scores: any array
-    :param axis: the axis to reduce (``None``: all of them)
-    """
-    if axis is None:
-        scores, axis = np.reshape(scores, -1), 0
-    values = np.sort(scores, axis=axis)
-    n = values.shape[axis]
-    cut = int(0.25 * n)
-    return np.mean(np.take(values, np.arange(cut, n - cut), axis=axis), axis=axis)
-
-
-def improvement_probability(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
-    """
-    rliable's ``metrics.probability_of_improvement``: P(X > Y) + P(X = Y) / 2 on each task (the Mann-Whitney U
-    statistic over n_x n_y), averaged over tasks.
-
-    :param scores_x: (runs of X, tasks)
-    :param scores_y: (runs of Y, tasks)
-    """
-    x, y = scores_x[:, None, :], scores_y[None, :, :]
-    return float(np.mean((x > y).mean(axis=(0, 1)) + 0.5 * (x == y).mean(axis=(0, 1))))
-
-
-def interval_estimates(score_dict: dict[str, Any], func: Any, reps: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``rly.get_interval_estimates`` (95% stratified bootstrap, percentile) with a fixed seed, so that a rerun on
-    the same stored runs writes the same table."""
-    import warnings
-
-    from rliable import library as rly
-
-    with warnings.catch_warnings():  # arch deprecates the RandomState that rliable hands it
-        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-        return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=np.random.RandomState(0))  # type: ignore[return-value]
 
 
 def probability_of_improvement(scores: dict[str, dict[str, np.ndarray]], envs: list[str], reps: int) -> dict[str, Any]:
@@ -306,7 +296,7 @@ def probability_of_improvement(scores: dict[str, dict[str, np.ndarray]], envs: l
 
 
 def summarize(
-    results: dict[str, dict[str, Any]], algos: list[str], envs: list[str], seeds: list[int], final_evals: int, reps: int
+    results: dict[str, RunResult], algos: list[str], envs: list[str], seeds: list[int], final_evals: int, reps: int
 ) -> dict[str, Any]:
     """
     rliable summary: per-env IQM with 95% stratified bootstrap CIs, aggregate metrics on min-max normalised
@@ -320,7 +310,7 @@ def summarize(
         for env_id in envs:
             cell = [results.get(run_key(algo, env_id, seed)) for seed in seeds]
             if all(r is not None for r in cell):
-                scores.setdefault(algo, {})[env_id] = np.array([final_score(r, final_evals) for r in cell])  # type: ignore[arg-type]
+                scores.setdefault(algo, {})[env_id] = np.array([final_score(r.mean_returns, final_evals) for r in cell])  # type: ignore[arg-type]
 
     def iqm_of_runs(x: np.ndarray) -> np.ndarray:
         return np.array([iqm(x)])
@@ -394,7 +384,7 @@ def markdown(summary: dict[str, Any], envs: list[str], labels: list[str], header
 
 
 def plot(
-    results: dict[str, dict[str, Any]],
+    results: dict[str, RunResult],
     summary: dict[str, Any],
     algos: list[str],
     envs: list[str],
@@ -409,28 +399,14 @@ def plot(
     import matplotlib.pyplot as plt
     from rliable import plot_utils
 
-    paths = []
-    fig, axes = plt.subplots(1, len(envs), figsize=(5.5 * len(envs), 4), squeeze=False)
-    for ax, env_id in zip(axes[0], envs, strict=True):
+    panels: dict[str, dict[str, list[RunResult]]] = {}
+    for env_id in envs:
+        panels[env_id] = {}
         for algo in algos:
             cell = [results.get(run_key(algo, env_id, seed)) for seed in seeds]
-            if not all(cell):
-                continue
-            length = min(len(r["mean_returns"]) for r in cell)  # type: ignore[index]
-            curves = np.array([r["mean_returns"][:length] for r in cell])[:, None, :]  # type: ignore[index]
-            steps = np.array(cell[0]["timesteps"][:length])  # type: ignore[index]
-            # IQM over runs at every evaluation, all time steps in one call per replication
-            point, interval = interval_estimates({algo: curves}, lambda x: iqm(x.reshape(-1, x.shape[-1]), axis=0), reps)
-            ax.plot(steps, point[algo], label=f"{ALGOS[algo].label} ({len(seeds)} seeds)")
-            ax.fill_between(steps, interval[algo][0], interval[algo][1], alpha=0.2)
-        ax.set_title(env_id)
-        ax.set_xlabel("env steps")
-        ax.set_ylabel("IQM deterministic return")
-        ax.legend(fontsize="small")
-    fig.tight_layout()
-    paths.append(out / "learning_curves.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+            if all(cell):
+                panels[env_id][ALGOS[algo].label] = cell  # type: ignore[assignment]
+    paths = [plot_curves(panels, out / "learning_curves.png", reps=reps)]
 
     if summary["aggregate"]:
         names = ["median", "iqm", "mean", "optimality_gap"]
@@ -526,7 +502,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     header = (
         f"IQM over {len(args.seeds)} seeds [95% stratified bootstrap CI] of the mean deterministic return of the last "
         f"{args.final_evals} evaluations ({args.eval_episodes} episodes every {args.eval_freq} steps), after "
-        f"{args.steps} env steps. Command: `python benchmarks/compare.py {command}`."
+        f"{args.steps} env steps. Command: `python -m benchmarks.compare {command}`."
     )
     table = markdown(summary, args.envs, labels, header)
     (out / "compare.md").write_text(table)
@@ -537,11 +513,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     report = {
         "config": {k: v for k, v in vars(args).items() if k not in ("out", "readme")},
         "summary": summary,
-        "runs": results,
+        "runs": {key: run.to_json() for key, run in results.items()},
         "wall_s": {
             "grid": grid_wall,
             "total": total_wall,
-            "runs_sum": float(sum(r["wall_s"] for r in results.values())),
+            "runs_sum": float(sum(r.wall_s for r in results.values())),
             **timings,
         },
     }

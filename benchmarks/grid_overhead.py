@@ -1,11 +1,11 @@
 """
-Overhead of the benchmark grid (benchmarks/compare.py on Ray) over running the same runs by hand.
+Overhead of the benchmark grid (``benchmarks.compare`` on Ray) over running the same runs by hand.
 
-    python benchmarks/grid_overhead.py --steps 3000 --seeds 0 1
+    python -m benchmarks.grid_overhead --steps 3000 --seeds 0 1
 
 "By hand" is what a user would type: one ``python -m sb3_epr.zoo train ...`` process per run, one after the other
 (the arguments are built by ``compare.zoo_arguments``, so both sides run exactly the same rl-zoo3 runs). "Grid" is
-one ``python benchmarks/compare.py`` process on a fresh local Ray instance with ``--num-cpus 1`` (runs one at a
+one ``python -m benchmarks.compare`` process on a fresh local Ray instance with ``--num-cpus 1`` (runs one at a
 time, like the sequence by hand), timed from start to exit: Ray start-up and shutdown, scheduling, result files,
 the rliable summary and the plots are all counted. Overhead = (grid - by hand) / by hand. The two sides run one
 after the other on the same machine; the order is ``--order`` (default: by hand first).
@@ -23,8 +23,7 @@ import sys
 import tempfile
 import time
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-import compare
+from benchmarks import compare
 
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
@@ -48,10 +47,11 @@ def by_hand(specs: list[dict], log_root: pathlib.Path) -> tuple[float, list[floa
 
 
 def on_grid(args: argparse.Namespace, out: pathlib.Path) -> float:
-    """Run the same runs with ``benchmarks/compare.py`` (local Ray, one run at a time); return its wall time."""
+    """Run the same runs with ``python -m benchmarks.compare`` (local Ray, one run at a time); return its wall time."""
     command = [
         sys.executable,
-        str(pathlib.Path(compare.__file__)),
+        "-m",
+        "benchmarks.compare",
         "--algos",
         *args.algos,
         "--envs",
@@ -128,7 +128,7 @@ def main() -> None:
         "overhead_percent": overhead,
         "load_average_1_5_15_min_at_end": list(os.getloadavg()),
         "machine": f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} CPUs".strip(),
-        "command": "python benchmarks/grid_overhead.py " + " ".join(sys.argv[1:]),
+        "command": "python -m benchmarks.grid_overhead " + " ".join(sys.argv[1:]),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1, default=str))

@@ -1,7 +1,7 @@
 """
 Why the LCB cannot rescue EPR on a narrow expert dataset: how finely does the bonus b(x, a) resolve actions?
 
-1. The expert dataset of ``offline.py`` (SB3's SAC after ``--behaviour-steps``, its deterministic action plus
+1. The expert dataset of ``benchmarks.offline`` (SB3's SAC after ``--behaviour-steps``, its deterministic action plus
    N(0, ``--behaviour-noise``^2), ``--episodes`` episodes), built locally with Minari.
 2. EPR trained offline on it for ``--gradient-steps`` updates, once per beta in ``--betas``.
 3. On ``--states`` dataset transitions, b, Q = min_j Q_j and Q^ = Q - beta b are evaluated on a grid of
@@ -13,28 +13,25 @@ If the least-bonus action sits further from the data action than the scale of th
 beta can make the LCB's actor act like the data. Prints a table and writes
 ``benchmarks/results/offline_bonus_resolution.json``.
 
-    .venv/bin/python benchmarks/offline_bonus_resolution.py
-    .venv/bin/python benchmarks/offline_bonus_resolution.py --paper-sizes --betas 50 --out benchmarks/results/...
+    python -m benchmarks.offline_bonus_resolution
+    python -m benchmarks.offline_bonus_resolution --paper-sizes --betas 50 --out benchmarks/results/...
 """
 
 import argparse
 import json
 import os
 import pathlib
-import sys
 import tempfile
 
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3.common.evaluation import evaluate_policy
 
+from benchmarks.offline import ENV_ID, behaviour_dataset  # the same dataset builder as the offline benchmark
+from benchmarks.protocol import evaluate
+from benchmarks.speed import PAPER_EPR  # the paper's network sizes
 from sb3_epr import EPR
 from sb3_epr.common.bonus import OptimismBonusCallback
-
-sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from offline import ENV_ID, behaviour_dataset  # the same dataset builder as the offline benchmark
-from speed import PAPER_EPR  # the paper's network sizes
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 
@@ -103,7 +100,7 @@ def main() -> None:
         model.learn_offline(dataset, gradient_steps=args.gradient_steps, log_interval=0)
         eval_env = gym.make(ENV_ID)
         eval_env.reset(seed=2000 + args.seed)
-        mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
+        mean, _ = evaluate(model, eval_env, args.eval_episodes)  # the shared protocol's evaluation
         np.random.seed(args.seed)  # the same dataset states for every beta
         rows.append(dict(beta=beta, eval_return=float(mean), **resolution(model, beta, args.states, args.grid)))
         print(f"  beta={beta:g} eval={mean:.1f}", flush=True)

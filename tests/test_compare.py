@@ -1,4 +1,4 @@
-"""benchmarks/compare.py: the grid on a real local Ray instance, resuming, and the rliable summary."""
+"""benchmarks.compare: the grid on a real local Ray instance, resuming, and the rliable summary."""
 
 import json
 import os
@@ -9,9 +9,10 @@ import sys
 import numpy as np
 import pytest
 
+from benchmarks import compare
+from benchmarks.protocol import RunResult, final_score
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "benchmarks"))
-import compare  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -29,14 +30,8 @@ def test_grid_skips_mdp_envs_for_pomdp_only_algos():
     assert all(spec.config.is_file() for spec in compare.ALGOS.values())
 
 
-def fake_run(algo: str, env_id: str, seed: int, curve: list[float]) -> dict:
-    return {
-        "algo": algo,
-        "env": env_id,
-        "seed": seed,
-        "timesteps": [100 * (i + 1) for i in range(len(curve))],
-        "mean_returns": curve,
-    }
+def fake_run(algo: str, env_id: str, seed: int, curve: list[float]) -> RunResult:
+    return RunResult(algo, env_id, seed, timesteps=[100 * (i + 1) for i in range(len(curve))], mean_returns=curve)
 
 
 def test_summary_iqm_and_probability_of_improvement():
@@ -58,7 +53,7 @@ def test_summary_iqm_and_probability_of_improvement():
     assert summary["aggregate"]["EPR"]["iqm"]["value"] > summary["aggregate"]["SAC"]["iqm"]["value"]
     assert summary["aggregate"]["EPR"]["n_envs"] == 2
     # a run's score averages its last evaluations
-    assert compare.final_score(fake_run("epr", "A-v0", 0, [1.0, 2.0, 4.0]), 2) == pytest.approx(3.0)
+    assert final_score(fake_run("epr", "A-v0", 0, [1.0, 2.0, 4.0]).mean_returns, 2) == pytest.approx(3.0)
 
 
 def test_numpy_statistics_match_rliable():
@@ -83,13 +78,14 @@ def test_two_run_grid_on_local_ray(tmp_path):
     readme.write_text(f"# title\n\n{compare.README_START}\nold\n{compare.README_END}\n\nafter\n")
     out = tmp_path / "grid"
     command = [
-        sys.executable, str(ROOT / "benchmarks" / "compare.py"), "--algos", "epr", "sac", "--envs", "Pendulum-v1",
+        sys.executable, "-m", "benchmarks.compare", "--algos", "epr", "sac", "--envs", "Pendulum-v1",
         "--seeds", "0", "--steps", "200", "--eval-freq", "100", "--eval-episodes", "1", "--final-evals", "1",
         "--params", "learning_starts:50", "batch_size:32", "--num-cpus", "2", "--reps", "100", "--out", str(out),
         "--readme", str(readme),
     ]  # fmt: skip
     env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}  # a local instance
     env["OMP_NUM_THREADS"] = "1"
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])  # run from tmp_path
     first = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, env=env, timeout=400)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     assert "2 runs in the grid, 0 already done, 2 to run" in first.stdout
@@ -97,9 +93,12 @@ def test_two_run_grid_on_local_ray(tmp_path):
 
     report = json.loads((out / "compare.json").read_text())
     assert set(report["runs"]) == {"epr__Pendulum-v1__0", "sac__Pendulum-v1__0"}
-    for run in report["runs"].values():
-        assert run["timesteps"] == [100, 200] and len(run["mean_returns"]) == 2
-        assert all(np.isfinite(run["mean_returns"])) and run["wall_s"] > 0
+    for key, record in report["runs"].items():
+        run = RunResult.from_json(record)  # one schema: the RunResult record
+        assert run.timesteps == [100, 200] and len(run.mean_returns) == 2
+        assert all(np.isfinite(run.mean_returns)) and run.wall_s > 0 and run.unit == "env steps"
+        assert run.config["steps"] == 200 and run.config["params"] == ["learning_starts:50", "batch_size:32"]
+        assert run.extra["host"] and RunResult.from_json(json.loads((out / "runs" / f"{key}.json").read_text())) == run
     table = (out / "compare.md").read_text()
     rows = [line for line in table.splitlines() if line.startswith("| EPR |") or line.startswith("| SAC |")]
     assert len(rows) == 2 and "Pendulum-v1" in table
