@@ -22,7 +22,7 @@ timed from inside, and compared to the wall time of ``learn()``, separately for 
 
 Usage::
 
-    MUJOCO_GL=egl python benchmarks/image_buffer_memory.py [--part all|memory|render] [--size 100000] [--image 84]
+    MUJOCO_GL=egl python -m benchmarks.image_buffer_memory [--part all|memory|render] [--size 100000] [--image 84]
 
 It prints the tables and writes ``benchmarks/results/image_buffer_memory.json`` (a part that is not run keeps its
 previous results).

@@ -2,8 +2,8 @@
 Speed benchmark: gradient updates per second of EPR and SB3 SAC, FLOPs of one EPR update at the paper's sizes
 against the machine's matmul rate at the same shapes, and replay-buffer bytes per stored step.
 
-    python benchmarks/speed.py                 # prints the tables, writes benchmarks/results/speed.json
-    python benchmarks/speed.py --device cuda   # on a GPU
+    python -m benchmarks.speed                 # prints the tables, writes benchmarks/results/speed.json
+    python -m benchmarks.speed --device cuda   # on a GPU
 
 1. Equal widths: EPR and SAC on Pendulum-v1, batch 256, actor (256, 256); SAC's critic (256, 256), EPR's f and g
    (256, 256) with the default d=64, n=256 and W3 width 128. Both are measured in one process, interleaved
