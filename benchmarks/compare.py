@@ -310,7 +310,7 @@ def summarize(
         for env_id in envs:
             cell = [results.get(run_key(algo, env_id, seed)) for seed in seeds]
             if all(r is not None for r in cell):
-                scores.setdefault(algo, {})[env_id] = np.array([final_score(r.mean_returns, final_evals) for r in cell])  # type: ignore[arg-type]
+                scores.setdefault(algo, {})[env_id] = np.array([final_score(r.mean_returns, final_evals) for r in cell])  # type: ignore[union-attr]
 
     def iqm_of_runs(x: np.ndarray) -> np.ndarray:
         return np.array([iqm(x)])

@@ -25,7 +25,7 @@ from sb3_epr import EPR
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 # Small networks so that a 2-core CPU runs the grid (see the README)
-CONFIG = dict(
+CONFIG: dict[str, Any] = dict(
     learning_starts=1000,
     batch_size=128,
     ent_coef=0.1,  # fixed, as rl-zoo's SAC for this env: the auto-tuned one starts at 1 and drowns the bonus
@@ -65,7 +65,7 @@ def run(env_id: str, seed: int, bonus_coef: float, steps: int, eval_every: int, 
     best_train: list[float | None] = []
 
     def on_eval(done: int, mean: float, std: float) -> None:
-        train_returns = [info["r"] for info in model.ep_info_buffer]
+        train_returns = [info["r"] for info in model.ep_info_buffer or []]
         best_train.append(float(max(train_returns)) if train_returns else None)
         print(f"  {env_id} seed={seed} beta={bonus_coef} steps={done} eval={mean:.1f}", flush=True)
 

@@ -32,6 +32,8 @@ def by_hand(specs: list[dict], log_root: pathlib.Path) -> tuple[float, list[floa
     """
     Run each spec as its own ``python -m sb3_epr.zoo train`` process, sequentially.
 
+    :param specs: the runs (``benchmarks.compare`` specs)
+    :param log_root: the folder of the runs' rl-zoo3 logs
     :return: the total wall time and each process's wall time
     """
     start = time.perf_counter()
@@ -47,7 +49,13 @@ def by_hand(specs: list[dict], log_root: pathlib.Path) -> tuple[float, list[floa
 
 
 def on_grid(args: argparse.Namespace, out: pathlib.Path) -> float:
-    """Run the same runs with ``python -m benchmarks.compare`` (local Ray, one run at a time); return its wall time."""
+    """
+    Run the same runs with ``python -m benchmarks.compare`` (local Ray, one run at a time).
+
+    :param args: the command-line arguments (the grid)
+    :param out: the grid's results folder
+    :return: its wall time
+    """
     command = [
         sys.executable,
         "-m",

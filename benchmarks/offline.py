@@ -21,6 +21,7 @@ import os
 import pathlib
 import tempfile
 import time
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -180,7 +181,9 @@ def summarize(runs: dict[str, RunResult], behaviour: dict, cloning: list[dict]) 
     :param cloning: behaviour cloning's result per seed
     :return: one row per policy
     """
-    rows: list[dict] = [{"policy": "behaviour (SAC)", "final_mean": behaviour["mean"], "final_std": behaviour["std"]}]
+    rows: list[dict[str, Any]] = [
+        {"policy": "behaviour (SAC)", "final_mean": behaviour["mean"], "final_std": behaviour["std"]}
+    ]
     if cloning:
         finals = [r["final_eval"] for r in cloning]
         rows.append({"policy": "behaviour cloning (ref.)", "final_mean": float(np.mean(finals)),
@@ -216,7 +219,7 @@ def main() -> None:
     start = time.perf_counter()
     dataset, behaviour_returns = behaviour_dataset(args.behaviour_steps, args.episodes, 0, "pendulum/sac-partial-v0",
                                                    args.behaviour_noise, args.random_episodes)
-    behaviour = dict(mean=float(np.mean(behaviour_returns)), std=float(np.std(behaviour_returns)),
+    behaviour: dict[str, Any] = dict(mean=float(np.mean(behaviour_returns)), std=float(np.std(behaviour_returns)),
                      episodes=len(behaviour_returns), seconds=time.perf_counter() - start,
                      sac_mean=float(np.mean(behaviour_returns[: args.episodes])),
                      random_mean=float(np.mean(behaviour_returns[args.episodes:])) if args.random_episodes else None)

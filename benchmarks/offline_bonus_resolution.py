@@ -22,6 +22,7 @@ import json
 import os
 import pathlib
 import tempfile
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -93,7 +94,7 @@ def main() -> None:
     print(f"behaviour policy: {np.mean(returns):.1f} over {len(returns)} episodes")
     rows = []
     for beta in args.betas:
-        sizes = PAPER_EPR if args.paper_sizes else {}
+        sizes: dict[str, Any] = PAPER_EPR if args.paper_sizes else {}
         model = EPR(
             "MlpPolicy", ENV_ID, seed=args.seed, bonus_coef=beta, bonus_ridge=0.01, bonus_refresh_interval=500, **sizes
         )

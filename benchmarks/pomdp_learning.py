@@ -115,7 +115,7 @@ class Checkpoint(BaseCallback):
 
 def run_one(
     name: str, seed: int, steps: int, eval_freq: int, eval_episodes: int, checkpoint_dir: pathlib.Path
-) -> dict[str, Any]:
+) -> RunResult:
     """
     Train one run and evaluate it along the way (resuming its checkpoint if there is one).
 
@@ -262,8 +262,8 @@ def main() -> None:
         [{**row, "seeds": ",".join(str(s) for s in row["seeds"])} for row in rows],
         ["run", "seeds", "final_mean", "final_std", "score_mean", "best_mean", "wall_s_mean"],
     )
-    for key, run in partial().items():
-        print(f"unfinished: {key} at {run.extra['num_timesteps']} steps, evaluations {run.mean_returns}")
+    for key, unfinished in partial().items():
+        print(f"unfinished: {key} at {unfinished.extra['num_timesteps']} steps, evaluations {unfinished.mean_returns}")
     if results:
         plot(results, args.out.with_suffix(".png"))
         print(f"wrote {args.out} and {args.out.with_suffix('.png')}")

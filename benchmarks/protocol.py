@@ -112,7 +112,7 @@ def evaluate(model: Any, env: Any, n_episodes: int) -> tuple[float, float]:
     from stable_baselines3.common.evaluation import evaluate_policy
 
     mean, std = evaluate_policy(model, env, n_eval_episodes=n_episodes, deterministic=True)
-    return float(mean), float(std)
+    return float(mean), float(std)  # type: ignore[arg-type]  # floats without return_episode_rewards
 
 
 @dataclass
