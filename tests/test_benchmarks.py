@@ -197,3 +197,22 @@ def test_plot_curves_writes_a_png(tmp_path):
     runs = [RunResult("a", "e", s, [1, 2, 3], [0.0, 1.0 + s, 2.0], unit="gradient steps") for s in range(3)]
     path = plot_curves({"panel": {"a": runs, "b": runs[:1]}}, tmp_path / "c.png", reps=50, references={"goal": 1.5})
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_committed_compare_grid_resumes_and_rewrites_its_summary(tmp_path, capsys):
+    """The converted run files are reused as they are (nothing to run, no Ray), and summarise to the stored table."""
+    import shutil
+
+    out = tmp_path / "compare"
+    shutil.copytree(RESULTS / "compare" / "runs", out / "runs")
+    stored = json.loads((RESULTS / "compare" / "compare.json").read_text())
+    config = stored["config"]
+    argv = ["--algos", *config["algos"], "--envs", *config["envs"], "--seeds", *map(str, config["seeds"]),
+            "--steps", str(config["steps"]), "--eval-freq", str(config["eval_freq"]),
+            "--eval-episodes", str(config["eval_episodes"]), "--final-evals", str(config["final_evals"]),
+            "--epr-config", config["epr_config"], "--out", str(out)]  # fmt: skip
+    report = compare.main(argv)
+    assert f"{len(stored['runs'])} runs in the grid, {len(stored['runs'])} already done, 0 to run" in capsys.readouterr().out
+    assert json.loads(json.dumps(report["summary"])) == stored["summary"] and report["runs"] == stored["runs"]
+    table = (out / "compare.md").read_text().splitlines()
+    assert table[1:] == (RESULTS / "compare" / "compare.md").read_text().splitlines()[1:]
