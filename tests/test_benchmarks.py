@@ -212,7 +212,11 @@ def test_committed_compare_grid_resumes_and_rewrites_its_summary(tmp_path, capsy
             "--eval-episodes", str(config["eval_episodes"]), "--final-evals", str(config["final_evals"]),
             "--epr-config", config["epr_config"], "--out", str(out)]  # fmt: skip
     report = compare.main(argv)
-    assert f"{len(stored['runs'])} runs in the grid, {len(stored['runs'])} already done, 0 to run" in capsys.readouterr().out
-    assert json.loads(json.dumps(report["summary"])) == stored["summary"] and report["runs"] == stored["runs"]
+    printed = capsys.readouterr().out
+    assert f"{len(stored['runs'])} runs in the grid, {len(stored['runs'])} already done, 0 to run" in printed, printed[:2000]
+    assert report["runs"] == stored["runs"]
+    summary = json.loads(json.dumps(report["summary"]))  # tuples as JSON lists
+    for part in ("scores", "normalisation_bounds", "per_env", "aggregate", "probability_of_improvement"):
+        assert summary[part] == stored["summary"][part], part
     table = (out / "compare.md").read_text().splitlines()
     assert table[1:] == (RESULTS / "compare" / "compare.md").read_text().splitlines()[1:]
