@@ -34,6 +34,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_epr.common.history import HistoryState, HistoryWindow
+from sb3_epr.common.history_encoders import HISTORY_ENCODERS, WindowEmbedding, make_history_encoder
 from sb3_epr.common.torch_layers import check_image_size
 
 DEFAULT_NET_ARCH: dict[str, list[int]] = {"pi": [256, 256], "f": [256, 256], "g": [256, 256], "qf": [128]}
@@ -168,6 +169,12 @@ class EPRPolicy(BasePolicy):
     :param optimizer_class: optimizer
     :param optimizer_kwargs: its keyword arguments
     :param n_critics: number of critic heads
+    :param history_encoder: how f reads the window x_t: ``"mlp"`` (an MLP over the concatenated window, the
+        default), ``"gru"`` or ``"transformer"`` (a sequence encoder over the L steps, each step the features of an
+        observation and the action before it, then a_t and an MLP head of widths ``net_arch["f"]`` to d; see
+        :mod:`sb3_epr.common.history_encoders`). The actor reads the concatenated window in every case.
+    :param history_encoder_kwargs: widths of the sequence encoder (``hidden_dim`` for ``"gru"``; ``model_dim``,
+        ``n_heads``, ``n_layers``, ``ff_dim`` for ``"transformer"``)
     """
 
     actor: Actor
@@ -200,6 +207,8 @@ class EPRPolicy(BasePolicy):
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         n_critics: int = 2,
+        history_encoder: str = "mlp",
+        history_encoder_kwargs: dict[str, Any] | None = None,
     ):
         if not isinstance(action_space, spaces.Box):
             raise TypeError(f"EPR is for continuous control: the action space must be a gymnasium Box, got {action_space}")
@@ -211,6 +220,13 @@ class EPRPolicy(BasePolicy):
         ):
             if int(value) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value}")
+        if history_encoder not in HISTORY_ENCODERS:
+            raise ValueError(f"history_encoder must be one of {list(HISTORY_ENCODERS)}, got {history_encoder!r}")
+        if history_encoder == "mlp" and history_encoder_kwargs:
+            raise ValueError(
+                f"history_encoder_kwargs {history_encoder_kwargs} are for a sequence encoder (history_encoder='gru' or "
+                "'transformer'); the MLP f takes its widths from net_arch['f']"
+            )
         super().__init__(
             observation_space,
             action_space,
@@ -246,6 +262,8 @@ class EPRPolicy(BasePolicy):
         self.use_expln = use_expln
         self.clip_mean = clip_mean
         self.n_critics = n_critics
+        self.history_encoder_kind = history_encoder
+        self.history_encoder_kwargs = dict(history_encoder_kwargs or {})
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -261,8 +279,17 @@ class EPRPolicy(BasePolicy):
         def mlp(in_dim: int, widths: list[int], out_dim: int) -> nn.Sequential:
             return nn.Sequential(*create_mlp(in_dim, out_dim, list(widths), self.activation_fn))
 
-        self.history_encoder = mlp(self.history_dim + action_dim, self.net_arch["f"], self.embedding_dim)  # f
-        self.history_encoder_target = mlp(self.history_dim + action_dim, self.net_arch["f"], self.embedding_dim)
+        def make_f() -> nn.Module:
+            if self.history_encoder_kind == "mlp":
+                return mlp(self.history_dim + action_dim, self.net_arch["f"], self.embedding_dim)
+            encoder = make_history_encoder(
+                self.history_encoder_kind, step_dim + action_dim, length, **self.history_encoder_kwargs
+            )
+            head = mlp(encoder.features_dim + action_dim, self.net_arch["f"], self.embedding_dim)
+            return WindowEmbedding(encoder, head, length, step_dim, action_dim)
+
+        self.history_encoder = make_f()  # f
+        self.history_encoder_target = make_f()
         self.history_encoder_target.load_state_dict(self.history_encoder.state_dict())
         self.history_encoder_target.requires_grad_(False)
         self.observation_encoder = mlp(step_dim, self.net_arch["g"], self.embedding_dim)  # g
@@ -323,6 +350,8 @@ class EPRPolicy(BasePolicy):
                 features_extractor_class=self.features_extractor_class,
                 features_extractor_kwargs=self.features_extractor_kwargs,
                 n_critics=self.n_critics,
+                history_encoder=self.history_encoder_kind,
+                history_encoder_kwargs=self.history_encoder_kwargs,
             )
         )
         return data
