@@ -5,7 +5,11 @@ Pendulum-v1: &pendulum
   policy: 'MlpPolicy'
   learning_rate: !!float 1e-3
 PendulumNoVel-v1: *pendulum
-default:
+default: &mujoco
   n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
   learning_starts: 10000
+HalfCheetah-v5: *mujoco
+HalfCheetahNoVel-v5: *mujoco
+Walker2d-v5: *mujoco
+Walker2dNoVel-v5: *mujoco
