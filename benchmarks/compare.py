@@ -8,8 +8,10 @@ Benchmark grid: algorithms x envs x seeds on Ray, every run an rl-zoo3 training 
 
 Algorithms (``--algos``): EPR (``zoo_configs/epr.yml``); SB3 SAC; sb3-contrib TQC and CrossQ; SAC on rl-zoo3's
 ``HistoryWrapper`` (the paper's "MLP history" baseline) and sb3-contrib RecurrentPPO, both on POMDP ids only
-(``*NoVel*``, ``*-pomdp-*``). The peers' hyper-parameters are in ``zoo_configs/benchmark/<algo>.yml`` (rl-zoo3's
-own entries where it has one).
+(``*NoVel*``, ``*-pomdp-*``), as are SAC+GRU and SAC+Transformer (SAC on the same HistoryWrapper with a GRU or a
+causal Transformer features extractor, ``sb3_epr.common.history_encoders``) and EPR+GRU (EPR with a GRU in its
+history encoder f, ``zoo_configs/benchmark/epr_gru.yml``). The peers' hyper-parameters are in
+``zoo_configs/benchmark/<algo>.yml`` (rl-zoo3's own entries where it has one).
 
 Each run is ``python -m sb3_epr.zoo train --algo A --env E --seed S -n STEPS --eval-freq N --eval-episodes K``,
 executed inside a Ray task (one CPU each, ``--gpus-per-run`` GPUs): the evaluation protocol is rl-zoo3's
@@ -21,8 +23,10 @@ protocol); an interrupted run starts over. The summary uses rliable: for each (e
 seeds' scores with a 95% stratified bootstrap confidence interval; the aggregate IQM, median, mean and optimality
 gap over envs of min-max normalised scores; and the probability of improvement of EPR over each peer on their
 shared envs. A run's score is its mean deterministic return over its last ``--final-evals`` evaluations (the paper
-averages the last 4). It writes ``<out>/compare.json``, ``<out>/compare.md`` (the table), and PNGs: learning curves
-(IQM over seeds, 95% CI), aggregate metrics and probability of improvement. ``--readme README.md`` copies the table
+averages the last 4). Each run's wall time (``wall_s``, evaluations included) is stored with it, and the table's
+cost column gives each algorithm's env steps per second of wall time over its runs. It writes
+``<out>/compare.json``, ``<out>/compare.md`` (the table), and PNGs: learning curves (IQM over seeds, 95% CI),
+aggregate metrics and probability of improvement. ``--readme README.md`` copies the table
 into the README between ``<!-- compare:start -->`` and ``<!-- compare:end -->``.
 """
 
@@ -69,6 +73,9 @@ ALGOS: dict[str, AlgoSpec] = {
     "crossq": AlgoSpec("crossq", CONFIGS / "benchmark" / "crossq.yml", "CrossQ"),
     "sac_history": AlgoSpec("sac", CONFIGS / "benchmark" / "sac_history.yml", "SAC+history", pomdp_only=True),
     "recurrent_ppo": AlgoSpec("ppo_lstm", CONFIGS / "benchmark" / "ppo_lstm.yml", "RecurrentPPO", pomdp_only=True),
+    "sac_gru": AlgoSpec("sac", CONFIGS / "benchmark" / "sac_gru.yml", "SAC+GRU", pomdp_only=True),
+    "sac_transformer": AlgoSpec("sac", CONFIGS / "benchmark" / "sac_transformer.yml", "SAC+Transformer", pomdp_only=True),
+    "epr_gru": AlgoSpec("epr", CONFIGS / "benchmark" / "epr_gru.yml", "EPR+GRU", pomdp_only=True),
 }
 
 
@@ -365,7 +372,15 @@ def summarize(
 
     poi = probability_of_improvement(scores, envs, reps)
 
+    # Cost: env steps per second of wall time (evaluations included) over all of an algorithm's runs
+    steps_per_second = {}
+    for algo in algos:
+        timed = [r for r in results.values() if r.get("algo") == algo and r.get("wall_s") and r.get("steps")]
+        if timed:
+            steps_per_second[ALGOS[algo].label] = float(sum(r["steps"] for r in timed) / sum(r["wall_s"] for r in timed))
+
     return {
+        "steps_per_second": steps_per_second,
         "per_env": per_env,
         "aggregate": aggregate_summary,
         "probability_of_improvement": poi,
@@ -377,8 +392,8 @@ def summarize(
 def markdown(summary: dict[str, Any], envs: list[str], labels: list[str], header: str) -> str:
     """The results table in Markdown."""
     envs = [e for e in envs if e in summary["per_env"]]
-    lines = [header, "", "| algorithm | " + " | ".join(envs) + " | aggregate IQM (normalised) | P(EPR > algo) |"]
-    lines.append("|---" * (len(envs) + 3) + "|")
+    lines = [header, "", "| algorithm | " + " | ".join(envs) + " | aggregate IQM (normalised) | P(EPR > algo) | env steps/s |"]
+    lines.append("|---" * (len(envs) + 4) + "|")
     for label in labels:
         cells = []
         for env_id in envs:
@@ -389,7 +404,9 @@ def markdown(summary: dict[str, Any], envs: list[str], labels: list[str], header
         agg_text += "" if agg is None else f" ({agg['n_envs']} env{'s' if agg['n_envs'] > 1 else ''})"
         poi = summary["probability_of_improvement"].get(f"EPR,{label}")
         poi_text = "—" if poi is None else f"{poi['value']:.2f} [{poi['ci'][0]:.2f}, {poi['ci'][1]:.2f}]"
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {agg_text} | {poi_text} |")
+        speed = summary.get("steps_per_second", {}).get(label)
+        speed_text = "—" if speed is None else f"{speed:.1f}"
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {agg_text} | {poi_text} | {speed_text} |")
     return "\n".join(lines) + "\n"
 
 
