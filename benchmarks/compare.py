@@ -365,9 +365,12 @@ def summarize(
     # Cost: env steps per second of wall time (evaluations included) over all of an algorithm's runs
     steps_per_second = {}
     for algo in algos:
-        timed = [r for r in results.values() if r.get("algo") == algo and r.get("wall_s") and r.get("steps")]
+        timed = [
+            r for r in results.values() if r.algo == algo and np.isfinite(r.wall_s) and r.wall_s > 0 and r.config.get("steps")
+        ]
         if timed:
-            steps_per_second[ALGOS[algo].label] = float(sum(r["steps"] for r in timed) / sum(r["wall_s"] for r in timed))
+            total_steps = sum(int(r.config["steps"]) for r in timed)
+            steps_per_second[ALGOS[algo].label] = float(total_steps / sum(r.wall_s for r in timed))
 
     return {
         "steps_per_second": steps_per_second,

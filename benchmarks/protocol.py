@@ -330,21 +330,25 @@ def improvement_probability(scores_x: np.ndarray, scores_y: np.ndarray) -> float
 
 def interval_estimates(score_dict: dict[str, Any], func: Any, reps: int) -> tuple[dict[str, Any], dict[str, Any]]:
     """
-    ``rly.get_interval_estimates`` (95% stratified bootstrap, percentile) with a fixed seed, so that a rerun on
-    the same stored runs writes the same table.
+    ``rly.get_interval_estimates`` (95% stratified bootstrap, percentile), made reproducible.
 
-    :param score_dict: name -> scores, (runs, tasks) or (runs, tasks, time steps)
-    :param func: the statistic: scores -> a 1-D array
-    :param reps: bootstrap replications
-    :return: point estimates and (2, ...) intervals, by name
+    rliable's ``StratifiedBootstrap.update_indices`` draws its resamples from NumPy's *global* generator
+    (``np.random.choice``), not from the ``random_state`` it is handed, so the same scores gave different CIs from
+    call to call. The global generator is seeded (0) for the call and restored afterwards, so that a rerun on the
+    same stored runs writes the same table.
     """
     import warnings
 
     from rliable import library as rly
 
-    with warnings.catch_warnings():  # arch deprecates the RandomState that rliable hands it
-        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-        return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=np.random.RandomState(0))  # type: ignore[return-value]
+    state = np.random.get_state()
+    np.random.seed(0)
+    try:
+        with warnings.catch_warnings():  # arch deprecates the RandomState that rliable hands it
+            warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+            return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=np.random.RandomState(0))  # type: ignore[return-value]
+    finally:
+        np.random.set_state(state)
 
 
 def plot_curves(
