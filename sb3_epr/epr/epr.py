@@ -40,6 +40,15 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_epr.common.bonus import BONUS_DEFAULTS, BonusMode, BonusSettings, ConfidenceBonusCallback, EllipticalBonus
+from sb3_epr.common.compiled_update import (
+    CompiledUpdate,
+    LearningRates,
+    adam_step,
+    check_adam,
+    compile_kwargs,
+    init_adam_state,
+    lerp_polyak,
+)
 from sb3_epr.common.buffers import DictHistoryReplayBuffer, HistoryReplayBuffer, HistoryReplayBufferSamples
 from sb3_epr.common.history import HistoryState, HistoryWindow
 from sb3_epr.epr.policies import (
@@ -148,7 +157,13 @@ def _same_source(dataset: Any, source: Any) -> bool:
 
 @contextmanager
 def _frozen(*modules: nn.Module) -> Iterator[None]:
-    """Stop parameter gradients of ``modules`` (inputs still get gradients), e.g. for the actor loss."""
+    """
+    Stop parameter gradients of ``modules`` (inputs still get gradients), e.g. for the actor loss. Inside the
+    compiled step it does nothing: there the optimizer steps take the gradients of their own parameters only.
+    """
+    if th.compiler.is_compiling():
+        yield
+        return
     params = [p for module in modules for p in module.parameters() if p.requires_grad]
     for param in params:
         param.requires_grad_(False)
@@ -253,6 +268,11 @@ class EPR(OffPolicyAlgorithm):
     :param bonus_decay: the decay of Sigma per update in ``"decay"`` mode
     :param bonus_rebuild_samples: M, the most buffer transitions a rebuild reads (weighted N / M when N > M)
     :param bonus_schedule: beta's schedule: ``"constant"`` or ``"linear"`` (down to 0 at the end of the run)
+    :param compile_update: False (default): the eager gradient step. True, or a dict of ``torch.compile``
+        arguments (merged over ``fullgraph=True, dynamic=False``; e.g. ``dict(mode="reduce-overhead")`` for CUDA
+        graphs on a GPU): the whole gradient step (:meth:`gradient_step`) is compiled into one graph, with the same
+        numbers as eager within float round-off. Compiling costs time once per process (see the docs for when it
+        pays); it is saved with the model, and where the compiler does not work the step runs eagerly, with a warning
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -313,6 +333,7 @@ class EPR(OffPolicyAlgorithm):
         bonus_decay: float = BONUS_DEFAULTS.decay,
         bonus_rebuild_samples: int = BONUS_DEFAULTS.rebuild_samples,
         bonus_schedule: str = "constant",
+        compile_update: bool | dict[str, Any] = False,
     ):
         # Checks every bonus argument before anything is built
         BonusSettings(
@@ -393,6 +414,9 @@ class EPR(OffPolicyAlgorithm):
         self.bonus_decay = float(bonus_decay)
         self.bonus_rebuild_samples = int(bonus_rebuild_samples)
         self.bonus_schedule = bonus_schedule
+        compile_kwargs(compile_update)  # checks it
+        self.compile_update = compile_update
+        self._compiled_update: CompiledUpdate | None = None  # built at the first train() call
 
         if _init_setup_model:
             self._setup_model()
@@ -457,6 +481,7 @@ class EPR(OffPolicyAlgorithm):
             # Sigma = lambda_b I until a ConfidenceBonusCallback builds it (or load() fills in the saved one)
             self._elliptical_bonus = EllipticalBonus(self.n_random_features, self.bonus_ridge, device=self.device)
         self.model_lr_schedule = FloatSchedule(self.model_learning_rate)
+        self._compiled_update = None  # rebuilt on the new modules at the next train() call
         if self.target_entropy == "auto":
             self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr,arg-type]
         else:
@@ -565,36 +590,94 @@ class EPR(OffPolicyAlgorithm):
         self.policy.set_training_mode(True)
         self._update_learning_rates()
         mode, beta = self.active_bonus_mode, self._bonus_beta
+        step: Any = self.gradient_step
+        beta_arg: float | th.Tensor = beta
+        if compile_kwargs(self.compile_update) is not None:
+            step, beta_arg = self._compiled_step(), self._compiled_beta.fill_(beta)
         logs = _TrainLogs()
         for gradient_step in range(gradient_steps):
-            for _ in range(self.representation_updates - 1):  # extra (f, g) updates on eq. 18
+            for _ in range(self.representation_updates - 1):  # extra (f, g) updates on eq. 18 (eager)
                 logs.add("representation_loss", self.representation_step(self.sample_batch(self.batch_size)))
             data = self.sample_batch(batch_size)
-            history, next_history = self.encode_windows(data)
-            # 4. representation: f~(x_t, a_t) from the online f, eq. 18 (f~ is also the critic's in the joint form)
-            f_normalized = self.policy.embed_history(history, data.actions)
-            representation_loss = self.representation_loss(f_normalized, data.next_observations)
-            actions_pi, log_prob = self.actor.action_log_prob(self.policy.actor_input(history))
-            log_prob = log_prob.reshape(-1, 1)
-            ent_coef = self.entropy_step(log_prob, logs)
-            # 5-6. critic on phi with the TD target of the mode (no bonus, UCB or LCB)
-            with th.no_grad():
-                phi_target = self.policy.phi_of(history, data.actions, target=True) if self._reads_target_phi(mode) else None
-            target_q = self.td_target(data, next_history, ent_coef, phi_target, mode, beta, logs)
-            phi = self.policy.phi(f_normalized) if self.critic_trains_encoder else phi_target
-            assert phi is not None
-            critic_loss = soft_q_loss(self.critic(phi), target_q)
-            self.representation_and_critic_step(representation_loss + critic_loss)
-            # 7. soft actor-critic on the learned Q (Q^ = Q - beta b under the LCB)
-            actor_loss = self.actor_loss(history, actions_pi, log_prob, ent_coef, mode, beta)
-            self.actor_step(actor_loss)
-            self.polyak_updates(gradient_step)
-            logs.add("representation_loss", representation_loss.detach())
-            logs.add("critic_loss", critic_loss.detach())
-            logs.add("actor_loss", actor_loss.detach())
+            extra = self.sample_extra_negatives()
+            if self.use_sde:
+                self.actor.reset_noise()  # new gSDE noise (outside the compiled step)
+            update_heads = gradient_step % self.target_update_interval == 0
+            for name, value in step(data, extra, update_heads, mode, beta_arg, logs).items():
+                logs.add(name, value)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         logs.record(self.logger)
+
+    def gradient_step(
+        self,
+        data: HistoryReplayBufferSamples,
+        extra_observations: Any,
+        update_target_heads: bool,
+        mode: BonusMode,
+        beta: float | th.Tensor,
+        logs: "_TrainLogs",
+    ) -> dict[str, th.Tensor]:
+        """
+        One gradient step of Algorithm 1 (steps 4-7) on a batch; ``compile_update`` compiles exactly this function.
+
+        :param data: the batch of windows
+        :param extra_observations: the extra negatives o_i ~ p(o) of eq. 18 (None when ``n_extra_negatives=0``)
+        :param update_target_heads: whether the target critic heads move this step (``target_update_interval``)
+        :param mode: the bonus mode
+        :param beta: beta >= 0
+        :param logs: where the entropy step and the bonus log
+        :return: the detached losses
+        """
+        history, next_history = self.encode_windows(data)
+        # 4. representation: f~(x_t, a_t) from the online f, eq. 18 (f~ is also the critic's in the joint form)
+        f_normalized = self.policy.embed_history(history, data.actions)
+        representation_loss = self.representation_loss(f_normalized, data.next_observations, extra_observations)
+        actions_pi, log_prob = self.actor.action_log_prob(self.policy.actor_input(history))
+        log_prob = log_prob.reshape(-1, 1)
+        ent_coef = self.entropy_step(log_prob, logs)
+        # 5-6. critic on phi with the TD target of the mode (no bonus, UCB or LCB)
+        with th.no_grad():
+            phi_target = self.policy.phi_of(history, data.actions, target=True) if self._reads_target_phi(mode) else None
+        target_q = self.td_target(data, next_history, ent_coef, phi_target, mode, beta, logs)
+        phi = self.policy.phi(f_normalized) if self.critic_trains_encoder else phi_target
+        assert phi is not None
+        critic_loss = soft_q_loss(self.critic(phi), target_q)
+        self.representation_and_critic_step(representation_loss + critic_loss)
+        # 7. soft actor-critic on the learned Q (Q^ = Q - beta b under the LCB)
+        actor_loss = self.actor_loss(history, actions_pi, log_prob, ent_coef, mode, beta)
+        self.actor_step(actor_loss)
+        self.polyak_updates(update_target_heads)
+        return {
+            "representation_loss": representation_loss.detach(),
+            "critic_loss": critic_loss.detach(),
+            "actor_loss": actor_loss.detach(),
+        }
+
+    # ------------------------------------------------------------------ compile_update
+    def _compiled_step(self) -> CompiledUpdate:
+        """The compiled :meth:`gradient_step` (built at the first call; the learning rates copied every call)."""
+        if self._compiled_update is None:
+            kwargs = compile_kwargs(self.compile_update)
+            assert kwargs is not None
+            optimizers = self._update_optimizers()
+            for optimizer in optimizers:
+                check_adam(optimizer)
+                init_adam_state(optimizer)  # Adam's lazy state, created now (the compiled step only updates it)
+            self._learning_rate_tensors = LearningRates(optimizers)
+            self._compiled_beta = th.zeros((), device=self.device)
+            self._compiled_update = CompiledUpdate(self.gradient_step, kwargs)
+        self._learning_rate_tensors.refresh()
+        return self._compiled_update
+
+    def _update_optimizers(self) -> list[th.optim.Optimizer]:
+        optimizers = [self.policy.model_optimizer, self.policy.critic_optimizer, self.actor.optimizer]
+        return optimizers + ([self.ent_coef_optimizer] if self.ent_coef_optimizer is not None else [])
+
+    @property
+    def update_is_compiled(self) -> bool:
+        """Whether train() runs the compiled step (False before the first train() call and after a fallback)."""
+        return self._compiled_update is not None and self._compiled_update.compiled is not None
 
     def _update_learning_rates(self) -> None:
         optimizers: list[th.optim.Optimizer] = [self.actor.optimizer, self.policy.critic_optimizer]
@@ -614,9 +697,7 @@ class EPR(OffPolicyAlgorithm):
         return self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
 
     def encode_windows(self, data: HistoryReplayBufferSamples) -> tuple[th.Tensor, th.Tensor]:
-        """The window features of x_t and (without gradient) of x_{t+1}; new gSDE noise when ``use_sde``."""
-        if self.use_sde:
-            self.actor.reset_noise()
+        """The window features of x_t and (without gradient) of x_{t+1}."""
         history = self.policy.history_features(data.observations, data.history_actions, data.history_mask)
         with th.no_grad():
             next_history = self.policy.history_features(
@@ -624,13 +705,22 @@ class EPR(OffPolicyAlgorithm):
             )
         return history, next_history
 
-    def representation_loss(self, f_normalized: th.Tensor, next_observations: Any) -> th.Tensor:
+    def sample_extra_negatives(self) -> Any:
+        """``n_extra_negatives`` observations o_i ~ p(o) from the buffer (None when there are none)."""
+        if self.n_extra_negatives == 0:
+            return None
+        return self.replay_buffer.sample_observations(self.n_extra_negatives, env=self._vec_normalize_env)
+
+    def representation_loss(
+        self, f_normalized: th.Tensor, next_observations: Any, extra_observations: Any = None
+    ) -> th.Tensor:
         """
         Eq. 18 on a batch: the positive g(o_{t+1}) of each row; the negatives the batch's o_{t+1} and
         ``n_extra_negatives`` observations o_i ~ p(o) from the buffer.
 
         :param f_normalized: f~(x_t, a_t), ``(B, d)``
         :param next_observations: the windows x_{t+1} (their last step is o_{t+1})
+        :param extra_observations: the extra negatives (None: sampled here when ``n_extra_negatives > 0``)
         """
         if isinstance(next_observations, dict):
             next_obs: Any = {key: value[:, -1] for key, value in next_observations.items()}
@@ -639,7 +729,7 @@ class EPR(OffPolicyAlgorithm):
         g_positive = self.policy.embed_observation(next_obs)
         g_negatives = g_positive
         if self.n_extra_negatives > 0:
-            extra = self.replay_buffer.sample_observations(self.n_extra_negatives, env=self._vec_normalize_env)
+            extra = self.sample_extra_negatives() if extra_observations is None else extra_observations
             g_negatives = th.cat([g_positive, self.policy.embed_observation(extra)], dim=0)
         return representation_loss(f_normalized, g_positive, g_negatives, self.energy_lambda, self.normalization_coef)
 
@@ -660,6 +750,10 @@ class EPR(OffPolicyAlgorithm):
             ent_coef = th.exp(self.log_ent_coef.detach())
             ent_coef_loss = -(self.log_ent_coef * (log_prob + float(self.target_entropy)).detach()).mean()
             logs.add("ent_coef_loss", ent_coef_loss.detach())
+            if th.compiler.is_compiling():  # inside compile_update's step: the same Adam step, traceable
+                adam_step(ent_coef_loss, [self.ent_coef_optimizer], self._learning_rate_tensors)
+                logs.add("ent_coef", ent_coef.detach().reshape(()))
+                return ent_coef
             self.ent_coef_optimizer.zero_grad()
             ent_coef_loss.backward()
             self.ent_coef_optimizer.step()
@@ -713,6 +807,9 @@ class EPR(OffPolicyAlgorithm):
 
     def representation_and_critic_step(self, loss: th.Tensor) -> None:
         """One step of f, g (and the shared features extractor) and the critic heads on eq. 18 + the TD loss."""
+        if th.compiler.is_compiling():  # inside compile_update's step: the same Adam steps, traceable
+            adam_step(loss, [self.policy.model_optimizer, self.policy.critic_optimizer], self._learning_rate_tensors)
+            return
         self.policy.model_optimizer.zero_grad()
         self.policy.critic_optimizer.zero_grad()
         loss.backward()
@@ -754,15 +851,26 @@ class EPR(OffPolicyAlgorithm):
 
     def actor_step(self, loss: th.Tensor) -> None:
         """One step of the actor."""
+        if th.compiler.is_compiling():  # inside compile_update's step: the actor's parameters only
+            adam_step(loss, [self.actor.optimizer], self._learning_rate_tensors)
+            return
         self.actor.optimizer.zero_grad()
         loss.backward()
         self.actor.optimizer.step()
 
-    def polyak_updates(self, gradient_step: int) -> None:
-        """Target heads <- tau (every ``target_update_interval`` steps), target f <- ``model_tau``."""
-        if gradient_step % self.target_update_interval == 0:
-            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+    def polyak_updates(self, update_target_heads: bool) -> None:
+        """
+        Target heads <- tau (when ``update_target_heads``: every ``target_update_interval`` steps), target f <-
+        ``model_tau``.
+        """
         policy = self.policy
+        if th.compiler.is_compiling():  # inside compile_update's step: in place, one lerp_ per list
+            if update_target_heads:
+                lerp_polyak(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+            lerp_polyak(policy.history_encoder.parameters(), policy.history_encoder_target.parameters(), self.model_tau)
+            return
+        if update_target_heads:
+            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
         polyak_update(policy.history_encoder.parameters(), policy.history_encoder_target.parameters(), self.model_tau)
 
     def ood_penalty_step(self) -> th.Tensor:
@@ -1029,6 +1137,7 @@ class EPR(OffPolicyAlgorithm):
     # ------------------------------------------------------------------ saving
     def _excluded_save_params(self) -> list[str]:
         excluded = ["actor", "critic", "critic_target", "_rollout_window", "_elliptical_bonus", "_offline_source"]
+        excluded += ["_compiled_update", "_learning_rate_tensors", "_compiled_beta"]  # rebuilt at train()
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

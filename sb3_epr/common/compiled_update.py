@@ -1,0 +1,220 @@
+"""
+The pieces that let ``torch.compile`` capture EPR's whole gradient step as one graph (``EPR(compile_update=...)``).
+
+Three things in a plain PyTorch training step stop the compiler; inside the compiled step they are replaced by
+equivalents it can trace, and the eager step is left exactly as it was:
+
+* ``loss.backward()`` and ``torch.autograd.grad`` break the graph unless ``torch._dynamo.config.trace_autograd_ops``
+  is on (torch >= 2.11); :class:`CompiledUpdate` turns it on while it compiles and runs the step.
+* ``Optimizer.step()`` always breaks the graph (``_use_grad_for_differentiable`` calls
+  ``torch._dynamo.graph_break()``), and so does ``zero_grad()``. :func:`adam_step` takes the gradients with
+  ``torch.autograd.grad`` and applies the same Adam update through the functional ``torch.optim.adam.adam``, on the
+  optimizer's own state (so eager steps, ``save`` and ``load`` see the same moments and step counts). The learning
+  rate is a 0-d tensor filled once per ``train()`` call, so a schedule never recompiles and never syncs.
+* Polyak averaging is one ``torch._foreach_lerp_`` (:func:`lerp_polyak`).
+
+Inductor's own random numbers differ from eager's; the step is compiled with ``fallback_random=True`` so that the
+actor's samples are eager's draws, in the same order, and a compiled run follows the eager one within float
+round-off.
+"""
+
+import contextlib
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any
+
+import torch as th
+from torch.optim.adam import adam as functional_adam
+
+# The torch.compile arguments of compile_update=True; a dict given by the user is merged over them
+DEFAULT_COMPILE_KWARGS: dict[str, Any] = {"fullgraph": True, "dynamic": False}
+_ADAMS = (th.optim.Adam, th.optim.AdamW)
+
+
+def compile_kwargs(compile_update: bool | dict[str, Any]) -> dict[str, Any] | None:
+    """
+    The ``torch.compile`` arguments of a ``compile_update`` value, or None for the eager step.
+
+    :param compile_update: False, True, or a dict of ``torch.compile`` arguments (merged over
+        ``fullgraph=True, dynamic=False``)
+    """
+    if compile_update is False or compile_update is None:
+        return None
+    if compile_update is True:
+        return dict(DEFAULT_COMPILE_KWARGS)
+    if isinstance(compile_update, dict):
+        unknown = set(compile_update) - {"fullgraph", "dynamic", "backend", "mode", "options", "disable"}
+        if unknown:
+            raise ValueError(f"compile_update got unknown torch.compile arguments {sorted(unknown)}")
+        return {**DEFAULT_COMPILE_KWARGS, **compile_update}
+    raise TypeError(f"compile_update must be False, True or a dict of torch.compile arguments, got {compile_update!r}")
+
+
+def check_adam(optimizer: th.optim.Optimizer) -> None:
+    """The compiled step applies Adam's update itself: refuse other optimizers (and Adam options it does not do)."""
+    if not isinstance(optimizer, _ADAMS):
+        raise TypeError(f"compile_update supports Adam and AdamW optimizers, got {type(optimizer).__name__}")
+    for group in optimizer.param_groups:
+        if group.get("differentiable") or isinstance(group["betas"][0], th.Tensor):
+            raise ValueError("compile_update does not support differentiable Adam or tensor betas")
+
+
+def init_adam_state(optimizer: th.optim.Optimizer) -> None:
+    """Create Adam's state of every parameter that has none, as ``Adam._init_group`` does before its first step."""
+    for group in optimizer.param_groups:
+        for param in group["params"]:
+            state = optimizer.state[param]
+            if len(state) != 0:
+                continue
+            if group["capturable"] or group["fused"]:
+                dtype = th.float32 if group["fused"] else th.get_default_dtype()
+                state["step"] = th.zeros((), dtype=dtype, device=param.device)
+            else:
+                state["step"] = th.tensor(0.0, dtype=th.get_default_dtype(), device="cpu")
+            state["exp_avg"] = th.zeros_like(param, memory_format=th.preserve_format)
+            state["exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
+            if group["amsgrad"]:
+                state["max_exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
+
+
+class LearningRates:
+    """0-d tensors that hold each param group's learning rate (on its parameters' device) for the compiled step."""
+
+    def __init__(self, optimizers: Sequence[th.optim.Optimizer]):
+        self.optimizers = list(optimizers)
+        self.tensors = [
+            [th.tensor(float(group["lr"]), device=group["params"][0].device) for group in optimizer.param_groups]
+            for optimizer in self.optimizers
+        ]
+
+    def refresh(self) -> None:
+        """Copy the param groups' current (float) learning rates into the tensors: a host write, no sync."""
+        for optimizer, tensors in zip(self.optimizers, self.tensors, strict=True):
+            for group, tensor in zip(optimizer.param_groups, tensors, strict=True):
+                tensor.fill_(float(group["lr"]))
+
+    def of(self, optimizer: th.optim.Optimizer) -> list[th.Tensor]:
+        for candidate, tensors in zip(self.optimizers, self.tensors, strict=True):
+            if candidate is optimizer:
+                return tensors
+        raise KeyError("this optimizer has no compiled learning rate")
+
+
+def adam_step(loss: th.Tensor, optimizers: Sequence[th.optim.Optimizer], learning_rates: LearningRates) -> None:
+    """
+    ``zero_grad(); loss.backward(); step()`` of each (Adam) optimizer, in a form the compiler captures: the
+    gradients of ``loss`` for the optimizers' parameters only (``torch.autograd.grad``), then Adam's update
+    (``torch.optim.adam.adam``) on the optimizers' own state. A parameter that gets no gradient is skipped, as
+    ``zero_grad(set_to_none=True)`` makes eager Adam skip it.
+
+    :param loss: the scalar loss
+    :param optimizers: the optimizers to step, each on its own parameters
+    :param learning_rates: the learning-rate tensors (see :class:`LearningRates`)
+    """
+    params = [param for optimizer in optimizers for group in optimizer.param_groups for param in group["params"]]
+    grads = th.autograd.grad(loss, params, allow_unused=True)
+    index = 0
+    with th.no_grad():
+        for optimizer in optimizers:
+            for group, lr in zip(optimizer.param_groups, learning_rates.of(optimizer), strict=True):
+                stepped, group_grads = [], []
+                for param in group["params"]:
+                    grad = grads[index]
+                    index += 1
+                    if grad is not None:
+                        stepped.append(param)
+                        group_grads.append(grad)
+                if not stepped:
+                    continue
+                states = [optimizer.state[param] for param in stepped]
+                functional_adam(
+                    stepped,
+                    group_grads,
+                    [state["exp_avg"] for state in states],
+                    [state["exp_avg_sq"] for state in states],
+                    [state["max_exp_avg_sq"] for state in states] if group["amsgrad"] else [],
+                    [state["step"] for state in states],
+                    foreach=False,
+                    fused=False,
+                    capturable=group["capturable"],
+                    decoupled_weight_decay=group.get("decoupled_weight_decay", isinstance(optimizer, th.optim.AdamW)),
+                    amsgrad=group["amsgrad"],
+                    beta1=group["betas"][0],
+                    beta2=group["betas"][1],
+                    lr=lr,
+                    weight_decay=group["weight_decay"],
+                    eps=group["eps"],
+                    maximize=group["maximize"],
+                )
+
+
+def lerp_polyak(params: Iterable[th.Tensor], target_params: Iterable[th.Tensor], tau: float) -> None:
+    """Polyak averaging in place, ``target <- target + tau (param - target)``, in one ``_foreach_lerp_``."""
+    with th.no_grad():
+        th._foreach_lerp_(list(target_params), list(params), tau)
+
+
+@contextlib.contextmanager
+def _compiler_settings() -> Iterator[None]:
+    """Trace backward/autograd.grad into the graph; inductor draws random numbers as eager does."""
+    import torch._dynamo
+    import torch._inductor.config
+
+    with torch._dynamo.config.patch(trace_autograd_ops=True), torch._inductor.config.patch(fallback_random=True):
+        yield
+
+
+class CompiledUpdate:
+    """
+    A gradient step compiled with ``torch.compile`` and run with the settings of :func:`_compiler_settings`.
+
+    If the compiler cannot be used (no C++ compiler, an unsupported Python, a backend error), the first call warns
+    and every call from then on runs the eager step: a model saved with ``compile_update`` still trains anywhere.
+    An error after the compiled step has run once is raised (it is not a missing compiler).
+
+    :param step: the eager gradient step
+    :param kwargs: the ``torch.compile`` arguments
+    """
+
+    def __init__(self, step: Callable[..., Any], kwargs: dict[str, Any]):
+        self.step = step
+        self.kwargs = kwargs
+        self.compiled: Callable[..., Any] | None = None
+        self.fell_back = False
+        self.n_compiled_calls = 0
+        try:
+            self.compiled = th.compile(step, **kwargs)
+        except Exception as error:  # e.g. "Dynamo is not supported on this Python", an unknown backend
+            self._fall_back(error)
+
+    def _fall_back(self, error: BaseException) -> None:
+        self.fell_back = True
+        self.compiled = None
+        warnings.warn(
+            f"compile_update: torch.compile is not usable here ({type(error).__name__}: {str(error)[:300]}); "
+            "the gradient step runs eagerly (same numbers, not faster).",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+    def __call__(self, *args: Any) -> Any:
+        if self.compiled is None:
+            return self.step(*args)
+        try:
+            with _compiler_settings():
+                result = self.compiled(*args)
+        except Exception as error:
+            if self.n_compiled_calls > 0:
+                raise
+            # Compilation happens before the graph runs (on fake tensors, the RNG state restored): nothing moved
+            self._fall_back(error)
+            return self.step(*args)
+        self.n_compiled_calls += 1
+        return result
+
+    def explain(self, *args: Any) -> Any:
+        """``torch._dynamo.explain`` of the step on these arguments (graph count and breaks), with its settings."""
+        import torch._dynamo
+
+        with _compiler_settings():
+            return torch._dynamo.explain(self.step)(*args)
