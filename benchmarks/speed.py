@@ -16,6 +16,13 @@ against the machine's matmul rate at the same shapes, and replay-buffer bytes pe
    matmul rate. SAC at width 1024 (actor (256, 256), critic (1024, 1024, 1024)) is measured the same way for scale.
 3. Buffer bytes per stored step for L = 1 and L = 8, against SB3's ReplayBuffer (Pendulum-v1 and HalfCheetah-v5
    spaces).
+
+``--compile`` measures ``EPR(compile_update=True)`` instead (writes benchmarks/results/speed_compile.json):
+updates/s compiled and eager at the defaults and at the paper's sizes (interleaved round by round, with the
+fraction of the matmul rate at the paper's sizes), the compile time (the first compiled train(1) call minus one
+eager update) and the break-even number of updates (compile time / time saved per update), and the whole loop
+(``learn()``, each algorithm's defaults, Pendulum-v1) of EPR compiled against SB3 SAC eager and SAC with its
+networks compiled (``nn.Module.compile``; SB3's train() is not written to be captured whole).
 """
 
 import argparse
@@ -160,6 +167,156 @@ def buffer_bytes(env_id: str) -> dict[str, Any]:
     return row
 
 
+# ---------------------------------------------------------------------- compile_update (python -m benchmarks.speed --compile)
+def _sync(device: str) -> None:
+    if device == "cuda":
+        th.cuda.synchronize()
+
+
+def compile_seconds(model: EPR, eager_update_seconds: float) -> float:
+    """Seconds of the first compiled train(1) call (tracing + inductor + one update) minus one eager update."""
+    _sync(str(model.device.type))
+    start = time.perf_counter()
+    model.train(1, 256)
+    _sync(str(model.device.type))
+    if not model.update_is_compiled:
+        raise RuntimeError("compile_update fell back to the eager step: nothing compiled to measure")
+    return time.perf_counter() - start - eager_update_seconds
+
+
+def compiled_updates(device: str, rounds: int, n_updates: int, sizes: dict[str, Any], label: str) -> dict[str, Any]:
+    """Updates/s of EPR eager and compiled at the same sizes, interleaved round by round; compile time; break-even."""
+    eager = filled(EPR("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=device, **sizes))
+    compiled = filled(
+        EPR("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=device, compile_update=True, **sizes)
+    )
+    eager.train(2, 256)  # warm up
+    eager_update = 1.0 / updates_per_second(eager, 2)
+    compile_s = compile_seconds(compiled, eager_update)  # type: ignore[arg-type]
+    compiled.train(2, 256)
+    eager_rates, compiled_rates = [], []
+    for _ in range(rounds):
+        eager_rates.append(updates_per_second(eager, n_updates))
+        compiled_rates.append(updates_per_second(compiled, n_updates))
+    ratios = [c / e for c, e in zip(compiled_rates, eager_rates, strict=True)]
+    eager_ups, compiled_ups = statistics.median(eager_rates), statistics.median(compiled_rates)
+    saved = 1.0 / eager_ups - 1.0 / compiled_ups
+    return {
+        "sizes": label,
+        "eager_updates_per_s": eager_ups,
+        "compiled_updates_per_s": compiled_ups,
+        "ratio_median": statistics.median(ratios),
+        "ratios": ratios,
+        "compile_seconds": compile_s,
+        "break_even_updates": compile_s / saved if saved > 0 else float("inf"),
+        "rounds": rounds,
+        "updates_per_round": n_updates,
+        "models": (eager, compiled),
+    }
+
+
+def paper_fraction(eager: EPR, compiled: EPR, device: str, n_updates: int, repeats: int) -> dict[str, Any]:
+    """The fraction of the matmul rate, eager and compiled: FLOPs counted on the eager update (the same math)."""
+    row = paper_sizes("EPR eager (paper sizes)", eager, device, n_updates, repeats)
+    times = []
+    for _ in range(repeats):
+        times.append(1.0 / updates_per_second(compiled, n_updates))
+    compiled_seconds = min(times)
+    achieved = row["update_gflop"] / compiled_seconds
+    return {
+        "eager": row,
+        "compiled_update_seconds": compiled_seconds,
+        "compiled_achieved_gflops_per_s": achieved,
+        "compiled_fraction_of_matmul_rate": achieved / row["matmul_gflops_per_s"],
+    }
+
+
+def _compile_sac_networks(sac: SAC) -> SAC:
+    """SAC with its networks compiled (``nn.Module.compile``); SB3's train() itself stays eager."""
+    for module in (sac.actor.latent_pi, sac.actor.mu, sac.actor.log_std, sac.critic, sac.critic_target):
+        module.compile()
+    return sac
+
+
+def whole_loop(device: str, rounds: int, steps: int, with_sac_compiled: bool) -> dict[str, Any]:
+    """
+    Env steps/s of ``learn()`` at each algorithm's defaults on Pendulum-v1 (one update per step), after the
+    warm-up (and the compile), interleaved round by round.
+    """
+    models: dict[str, BaseAlgorithm] = {
+        "epr_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True),
+        "epr_eager": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device),
+        "sac_eager": SAC("MlpPolicy", "Pendulum-v1", seed=0, device=device),
+    }
+    if with_sac_compiled:
+        models["sac_compiled_networks"] = _compile_sac_networks(SAC("MlpPolicy", "Pendulum-v1", seed=0, device=device))
+    warm_up: dict[str, float] = {}
+    for name, model in models.items():  # past learning_starts, so that the first updates (and compiles) are done
+        start = time.perf_counter()
+        model.learn(model.learning_starts + 20)
+        warm_up[name] = time.perf_counter() - start
+    rates: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(rounds):
+        for name, model in models.items():
+            start = time.perf_counter()
+            model.learn(steps, reset_num_timesteps=False)
+            rates[name].append(steps / (time.perf_counter() - start))
+    result: dict[str, Any] = {
+        "steps_per_round": steps,
+        "rounds": rounds,
+        "warm_up_seconds": warm_up,
+        "steps_per_s": {name: statistics.median(values) for name, values in rates.items()},
+        "steps_per_s_rounds": rates,
+    }
+    for other in [name for name in models if name != "epr_compiled"]:
+        per_round = [c / o for c, o in zip(rates["epr_compiled"], rates[other], strict=True)]
+        result[f"epr_compiled_over_{other}"] = statistics.median(per_round)
+        result[f"epr_compiled_over_{other}_rounds"] = per_round
+    return result
+
+
+def compile_main(args: argparse.Namespace) -> None:
+    """The compile_update measurements; writes ``args.compile_out``."""
+    import os
+    import platform
+
+    result: dict[str, Any] = {
+        "device": args.device,
+        "torch_threads": th.get_num_threads(),
+        "torch": th.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "load_average_at_start": os.getloadavg(),
+    }
+    equal = compiled_updates(args.device, args.rounds, args.updates, {}, "defaults (f, g 256x2, d=64, n=256)")
+    equal.pop("models")
+    result["updates_equal_widths"] = equal
+    print(f"\nEPR updates/s at the defaults: eager {equal['eager_updates_per_s']:.1f}, compiled "
+          f"{equal['compiled_updates_per_s']:.1f}, ratio {equal['ratio_median']:.3f} {[round(r, 3) for r in equal['ratios']]}")
+    print(f"compile {equal['compile_seconds']:.1f} s, break-even {equal['break_even_updates']:.0f} updates", flush=True)
+    if not args.skip_paper:
+        paper = compiled_updates(args.device, args.repeats, args.paper_updates, PAPER_EPR, "paper (f, g 1024x3, n=1024)")
+        eager, compiled = paper.pop("models")
+        paper["fraction"] = paper_fraction(eager, compiled, args.device, args.paper_updates, args.repeats)
+        del eager, compiled
+        result["updates_paper_sizes"] = paper
+        fraction = paper["fraction"]
+        print(f"\nEPR updates/s at the paper's sizes: eager {paper['eager_updates_per_s']:.2f}, compiled "
+              f"{paper['compiled_updates_per_s']:.2f}, ratio {paper['ratio_median']:.3f}; fraction of the matmul rate "
+              f"eager {fraction['eager']['fraction_of_matmul_rate']:.2f}, compiled "
+              f"{fraction['compiled_fraction_of_matmul_rate']:.2f}")
+        print(f"compile {paper['compile_seconds']:.1f} s, break-even {paper['break_even_updates']:.0f} updates", flush=True)
+    if not args.skip_loop:
+        loop = whole_loop(args.device, args.rounds, args.loop_steps, not args.skip_sac_compiled)
+        result["whole_loop_defaults"] = loop
+        rates = {k: round(v, 1) for k, v in loop["steps_per_s"].items()}
+        print("\nWhole loop (learn(), defaults, Pendulum-v1), env steps/s:", rates)
+        print({k: round(v, 3) for k, v in loop.items() if k.startswith("epr_compiled_over") and not k.endswith("rounds")})
+    result["load_average_at_end"] = os.getloadavg()
+    args.compile_out.parent.mkdir(parents=True, exist_ok=True)
+    args.compile_out.write_text(json.dumps(result, indent=1))
+    print(f"\nwrote {args.compile_out}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -170,8 +327,16 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-paper", action="store_true")
     parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "speed.json")
+    parser.add_argument("--compile", action="store_true", help="only the compile_update measurements")
+    parser.add_argument("--skip-loop", action="store_true", help="with --compile: no whole-loop measurement")
+    parser.add_argument("--skip-sac-compiled", action="store_true", help="with --compile: no SAC with compiled networks")
+    parser.add_argument("--loop-steps", type=int, default=300, help="with --compile: env steps per whole-loop round")
+    parser.add_argument("--compile-out", type=pathlib.Path, default=RESULTS / "speed_compile.json")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
+    if args.compile:
+        compile_main(args)
+        return
 
     result: dict[str, Any] = {"device": args.device, "torch_threads": th.get_num_threads(), "torch": th.__version__}
     result["equal_widths"] = equal_widths(args.device, args.rounds, args.updates)

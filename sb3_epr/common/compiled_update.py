@@ -160,7 +160,10 @@ def _compiler_settings() -> Iterator[None]:
     import torch._dynamo
     import torch._inductor.config
 
-    with torch._dynamo.config.patch(trace_autograd_ops=True), torch._inductor.config.patch(fallback_random=True):
+    # Each model compiles its own entry of the one gradient_step code object: allow more than 8 models a process
+    limit = max(int(torch._dynamo.config.recompile_limit), 64)
+    dynamo = torch._dynamo.config.patch(trace_autograd_ops=True, recompile_limit=limit)
+    with dynamo, torch._inductor.config.patch(fallback_random=True):
         yield
 
 

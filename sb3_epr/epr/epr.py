@@ -414,7 +414,10 @@ class EPR(OffPolicyAlgorithm):
         self.bonus_decay = float(bonus_decay)
         self.bonus_rebuild_samples = int(bonus_rebuild_samples)
         self.bonus_schedule = bonus_schedule
-        compile_kwargs(compile_update)  # checks it
+        if compile_kwargs(compile_update) is not None and use_sde:
+            # gSDE keeps its noise matrix, with its autograd graph, on the actor between calls: the compiler
+            # cannot take gradients through a graph made outside the compiled step
+            raise ValueError("compile_update does not support use_sde=True (gSDE); use the eager step")
         self.compile_update = compile_update
         self._compiled_update: CompiledUpdate | None = None  # built at the first train() call
 
@@ -600,8 +603,6 @@ class EPR(OffPolicyAlgorithm):
                 logs.add("representation_loss", self.representation_step(self.sample_batch(self.batch_size)))
             data = self.sample_batch(batch_size)
             extra = self.sample_extra_negatives()
-            if self.use_sde:
-                self.actor.reset_noise()  # new gSDE noise (outside the compiled step)
             update_heads = gradient_step % self.target_update_interval == 0
             for name, value in step(data, extra, update_heads, mode, beta_arg, logs).items():
                 logs.add(name, value)
@@ -697,7 +698,9 @@ class EPR(OffPolicyAlgorithm):
         return self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
 
     def encode_windows(self, data: HistoryReplayBufferSamples) -> tuple[th.Tensor, th.Tensor]:
-        """The window features of x_t and (without gradient) of x_{t+1}."""
+        """The window features of x_t and (without gradient) of x_{t+1}; new gSDE noise when ``use_sde``."""
+        if self.use_sde:
+            self.actor.reset_noise()
         history = self.policy.history_features(data.observations, data.history_actions, data.history_mask)
         with th.no_grad():
             next_history = self.policy.history_features(
@@ -768,7 +771,7 @@ class EPR(OffPolicyAlgorithm):
         ent_coef: th.Tensor,
         phi_target: th.Tensor | None,
         mode: BonusMode,
-        beta: float,
+        beta: float | th.Tensor,
         logs: "_TrainLogs | None" = None,
     ) -> th.Tensor:
         """
@@ -784,7 +787,7 @@ class EPR(OffPolicyAlgorithm):
         :param ent_coef: alpha_ent
         :param phi_target: phi(x_t, a_t) from the target f (needed by the bonus modes)
         :param mode: the bonus mode
-        :param beta: beta >= 0
+        :param beta: beta >= 0 (a 0-d tensor in the compiled step)
         :param logs: where to log the bonus of the batch
         """
         next_actions, next_log_prob = self.actor.action_log_prob(self.policy.actor_input(next_history))
@@ -823,7 +826,7 @@ class EPR(OffPolicyAlgorithm):
         log_prob: th.Tensor,
         ent_coef: th.Tensor,
         mode: BonusMode,
-        beta: float,
+        beta: float | th.Tensor,
     ) -> th.Tensor:
         """
         ``mean(alpha_ent log pi(a | x_t) - Q^(x_t, a))``, a ~ pi(. | x_t), with the encoders and the critic frozen:
