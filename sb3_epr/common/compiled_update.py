@@ -7,7 +7,7 @@ equivalents it can trace, and the eager step is left exactly as it was:
 * ``loss.backward()`` and ``torch.autograd.grad`` break the graph unless ``torch._dynamo.config.trace_autograd_ops``
   is on (torch >= 2.11); :class:`CompiledUpdate` turns it on while it compiles and runs the step.
 * ``Optimizer.step()`` always breaks the graph (``_use_grad_for_differentiable`` calls
-  ``torch._dynamo.graph_break()``), and so does ``zero_grad()``. :func:`adam_step` takes the gradients with
+  ``torch._dynamo.graph_break()``), and so does ``zero_grad()``. :class:`CompiledAdam` takes the gradients with
   ``torch.autograd.grad`` and applies the same Adam update through the functional ``torch.optim.adam.adam``, on the
   optimizer's own state (so eager steps, ``save`` and ``load`` see the same moments and step counts). The learning
   rate is a 0-d tensor filled once per ``train()`` call, so a schedule never recompiles and never syncs.
@@ -77,75 +77,107 @@ def init_adam_state(optimizer: th.optim.Optimizer) -> None:
                 state["max_exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
 
 
-class LearningRates:
-    """0-d tensors that hold each param group's learning rate (on its parameters' device) for the compiled step."""
+class _AdamGroup:
+    """One param group of an Adam optimizer as the compiled step reads it: tensors and constants, no optimizer."""
 
-    def __init__(self, optimizers: Sequence[th.optim.Optimizer]):
-        self.optimizers = list(optimizers)
-        self.tensors = [
-            [th.tensor(float(group["lr"]), device=group["params"][0].device) for group in optimizer.param_groups]
-            for optimizer in self.optimizers
-        ]
+    def __init__(self, optimizer: th.optim.Optimizer, group: dict[str, Any]):
+        self.group = group
+        self.params: list[th.Tensor] = list(group["params"])
+        states = [optimizer.state[param] for param in self.params]
+        self.exp_avgs = [state["exp_avg"] for state in states]
+        self.exp_avg_sqs = [state["exp_avg_sq"] for state in states]
+        self.max_exp_avg_sqs = [state["max_exp_avg_sq"] for state in states] if group["amsgrad"] else []
+        self.steps = [state["step"] for state in states]
+        self.lr = th.tensor(float(group["lr"]), device=self.params[0].device)  # filled by refresh(): no recompile
+        self.options: dict[str, Any] = dict(
+            capturable=group["capturable"],
+            decoupled_weight_decay=group.get("decoupled_weight_decay", isinstance(optimizer, th.optim.AdamW)),
+            amsgrad=group["amsgrad"],
+            beta1=group["betas"][0],
+            beta2=group["betas"][1],
+            weight_decay=group["weight_decay"],
+            eps=group["eps"],
+            maximize=group["maximize"],
+        )
+
+    def is_current(self, optimizer: th.optim.Optimizer) -> bool:
+        """Whether the optimizer still holds these very state tensors (``load_state_dict`` replaces them)."""
+        pairs = zip(self.params, self.exp_avgs, strict=True)
+        return all(optimizer.state[param].get("exp_avg") is avg for param, avg in pairs)
+
+    def step(self, grads: Sequence[th.Tensor | None]) -> None:
+        """Adam's update of the parameters that got a gradient (eager Adam skips the others as well)."""
+        chosen = [i for i, grad in enumerate(grads) if grad is not None]
+        if not chosen:
+            return
+        functional_adam(
+            [self.params[i] for i in chosen],
+            [grads[i] for i in chosen],  # type: ignore[misc]
+            [self.exp_avgs[i] for i in chosen],
+            [self.exp_avg_sqs[i] for i in chosen],
+            [self.max_exp_avg_sqs[i] for i in chosen] if self.max_exp_avg_sqs else [],
+            [self.steps[i] for i in chosen],
+            foreach=False,
+            fused=False,
+            lr=self.lr,
+            **self.options,
+        )
+
+
+class CompiledAdam:
+    """
+    The Adam optimizers of a model in the form the compiled step uses: ``step(loss, *names)`` is
+    ``zero_grad(); loss.backward(); step()`` of each named optimizer. It takes the gradients of ``loss`` for those
+    optimizers' parameters only (``torch.autograd.grad``), then applies Adam's update (``torch.optim.adam.adam``)
+    to the optimizers' own state, which is created here if missing (as Adam creates it lazily). Nothing inside
+    reads the optimizer objects (torch.compile guards every hyper-parameter of an optimizer it sees, so a new
+    learning rate would recompile): the learning rates are 0-d tensors that :meth:`refresh` fills once per
+    ``train()`` call (a host write, no sync).
+
+    :param optimizers: the optimizers by name
+    """
+
+    def __init__(self, optimizers: dict[str, th.optim.Optimizer]):
+        for optimizer in optimizers.values():
+            check_adam(optimizer)
+            init_adam_state(optimizer)
+        self.optimizers = dict(optimizers)
+        self.groups = {
+            name: [_AdamGroup(optimizer, group) for group in optimizer.param_groups]
+            for name, optimizer in optimizers.items()
+        }
+
+    def is_current(self) -> bool:
+        """False when an optimizer's state was replaced (``load_state_dict``) since this was built."""
+        return all(
+            group.is_current(self.optimizers[name]) for name, groups in self.groups.items() for group in groups
+        )
 
     def refresh(self) -> None:
-        """Copy the param groups' current (float) learning rates into the tensors: a host write, no sync."""
-        for optimizer, tensors in zip(self.optimizers, self.tensors, strict=True):
-            for group, tensor in zip(optimizer.param_groups, tensors, strict=True):
-                tensor.fill_(float(group["lr"]))
+        """Copy the param groups' current (float) learning rates into the tensors the compiled step reads."""
+        for groups in self.groups.values():
+            for group in groups:
+                group.lr.fill_(float(group.group["lr"]))
 
-    def of(self, optimizer: th.optim.Optimizer) -> list[th.Tensor]:
-        for candidate, tensors in zip(self.optimizers, self.tensors, strict=True):
-            if candidate is optimizer:
-                return tensors
-        raise KeyError("this optimizer has no compiled learning rate")
+    def learning_rate(self, name: str) -> th.Tensor:
+        """The learning-rate tensor of the first param group of optimizer ``name``."""
+        return self.groups[name][0].lr
 
+    def step(self, loss: th.Tensor, *names: str) -> None:
+        """
+        One Adam step of each named optimizer on ``loss``.
 
-def adam_step(loss: th.Tensor, optimizers: Sequence[th.optim.Optimizer], learning_rates: LearningRates) -> None:
-    """
-    ``zero_grad(); loss.backward(); step()`` of each (Adam) optimizer, in a form the compiler captures: the
-    gradients of ``loss`` for the optimizers' parameters only (``torch.autograd.grad``), then Adam's update
-    (``torch.optim.adam.adam``) on the optimizers' own state. A parameter that gets no gradient is skipped, as
-    ``zero_grad(set_to_none=True)`` makes eager Adam skip it.
-
-    :param loss: the scalar loss
-    :param optimizers: the optimizers to step, each on its own parameters
-    :param learning_rates: the learning-rate tensors (see :class:`LearningRates`)
-    """
-    params = [param for optimizer in optimizers for group in optimizer.param_groups for param in group["params"]]
-    grads = th.autograd.grad(loss, params, allow_unused=True)
-    index = 0
-    with th.no_grad():
-        for optimizer in optimizers:
-            for group, lr in zip(optimizer.param_groups, learning_rates.of(optimizer), strict=True):
-                stepped, group_grads = [], []
-                for param in group["params"]:
-                    grad = grads[index]
-                    index += 1
-                    if grad is not None:
-                        stepped.append(param)
-                        group_grads.append(grad)
-                if not stepped:
-                    continue
-                states = [optimizer.state[param] for param in stepped]
-                functional_adam(
-                    stepped,
-                    group_grads,
-                    [state["exp_avg"] for state in states],
-                    [state["exp_avg_sq"] for state in states],
-                    [state["max_exp_avg_sq"] for state in states] if group["amsgrad"] else [],
-                    [state["step"] for state in states],
-                    foreach=False,
-                    fused=False,
-                    capturable=group["capturable"],
-                    decoupled_weight_decay=group.get("decoupled_weight_decay", isinstance(optimizer, th.optim.AdamW)),
-                    amsgrad=group["amsgrad"],
-                    beta1=group["betas"][0],
-                    beta2=group["betas"][1],
-                    lr=lr,
-                    weight_decay=group["weight_decay"],
-                    eps=group["eps"],
-                    maximize=group["maximize"],
-                )
+        :param loss: the scalar loss
+        :param names: which optimizers
+        """
+        groups = [group for name in names for group in self.groups[name]]
+        params = [param for group in groups for param in group.params]
+        grads = th.autograd.grad(loss, params, allow_unused=True)
+        start = 0
+        with th.no_grad():
+            for group in groups:
+                group.step(grads[start : start + len(group.params)])
+                start += len(group.params)
 
 
 def lerp_polyak(params: Iterable[th.Tensor], target_params: Iterable[th.Tensor], tau: float) -> None:

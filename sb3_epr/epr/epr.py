@@ -41,12 +41,9 @@ from torch.nn import functional as F
 
 from sb3_epr.common.bonus import BONUS_DEFAULTS, BonusMode, BonusSettings, ConfidenceBonusCallback, EllipticalBonus
 from sb3_epr.common.compiled_update import (
+    CompiledAdam,
     CompiledUpdate,
-    LearningRates,
-    adam_step,
-    check_adam,
     compile_kwargs,
-    init_adam_state,
     lerp_polyak,
 )
 from sb3_epr.common.buffers import DictHistoryReplayBuffer, HistoryReplayBuffer, HistoryReplayBufferSamples
@@ -129,6 +126,12 @@ class _TrainLogs:
 
     def add_bonus(self, bonus: th.Tensor) -> None:
         self.bonuses.append(bonus.detach().reshape(-1))
+
+    def extend(self, other: "_TrainLogs") -> None:
+        """Append the values of ``other`` (one gradient step's) to these."""
+        for name, values in other.values.items():
+            self.values[name].extend(values)
+        self.bonuses.extend(other.bonuses)
 
     def record(self, logger: Any) -> None:
         for name, values in self.values.items():
@@ -604,8 +607,7 @@ class EPR(OffPolicyAlgorithm):
             data = self.sample_batch(batch_size)
             extra = self.sample_extra_negatives()
             update_heads = gradient_step % self.target_update_interval == 0
-            for name, value in step(data, extra, update_heads, mode, beta_arg, logs).items():
-                logs.add(name, value)
+            logs.extend(step(data, extra, update_heads, mode, beta_arg))
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         logs.record(self.logger)
@@ -617,8 +619,7 @@ class EPR(OffPolicyAlgorithm):
         update_target_heads: bool,
         mode: BonusMode,
         beta: float | th.Tensor,
-        logs: "_TrainLogs",
-    ) -> dict[str, th.Tensor]:
+    ) -> "_TrainLogs":
         """
         One gradient step of Algorithm 1 (steps 4-7) on a batch; ``compile_update`` compiles exactly this function.
 
@@ -627,9 +628,9 @@ class EPR(OffPolicyAlgorithm):
         :param update_target_heads: whether the target critic heads move this step (``target_update_interval``)
         :param mode: the bonus mode
         :param beta: beta >= 0
-        :param logs: where the entropy step and the bonus log
-        :return: the detached losses
+        :return: the step's logs (detached tensors)
         """
+        logs = _TrainLogs()  # a new one each step: the compiled step's inputs do not change from step to step
         history, next_history = self.encode_windows(data)
         # 4. representation: f~(x_t, a_t) from the online f, eq. 18 (f~ is also the critic's in the joint form)
         f_normalized = self.policy.embed_history(history, data.actions)
@@ -649,31 +650,29 @@ class EPR(OffPolicyAlgorithm):
         actor_loss = self.actor_loss(history, actions_pi, log_prob, ent_coef, mode, beta)
         self.actor_step(actor_loss)
         self.polyak_updates(update_target_heads)
-        return {
-            "representation_loss": representation_loss.detach(),
-            "critic_loss": critic_loss.detach(),
-            "actor_loss": actor_loss.detach(),
-        }
+        logs.add("representation_loss", representation_loss.detach())
+        logs.add("critic_loss", critic_loss.detach())
+        logs.add("actor_loss", actor_loss.detach())
+        return logs
 
     # ------------------------------------------------------------------ compile_update
     def _compiled_step(self) -> CompiledUpdate:
-        """The compiled :meth:`gradient_step` (built at the first call; the learning rates copied every call)."""
-        if self._compiled_update is None:
+        """
+        The compiled :meth:`gradient_step`, built at the first call (and again if an optimizer's state was replaced,
+        e.g. by ``set_parameters``); the learning rates are copied into it at every call.
+        """
+        if self._compiled_update is None or not self._compiled_adam.is_current():  # type: ignore[has-type]
             kwargs = compile_kwargs(self.compile_update)
             assert kwargs is not None
-            optimizers = self._update_optimizers()
-            for optimizer in optimizers:
-                check_adam(optimizer)
-                init_adam_state(optimizer)  # Adam's lazy state, created now (the compiled step only updates it)
-            self._learning_rate_tensors = LearningRates(optimizers)
+            optimizers = {"model": self.policy.model_optimizer, "critic": self.policy.critic_optimizer}
+            optimizers["actor"] = self.actor.optimizer
+            if self.ent_coef_optimizer is not None:
+                optimizers["ent_coef"] = self.ent_coef_optimizer
+            self._compiled_adam = CompiledAdam(optimizers)  # creates Adam's state now (the step only updates it)
             self._compiled_beta = th.zeros((), device=self.device)
             self._compiled_update = CompiledUpdate(self.gradient_step, kwargs)
-        self._learning_rate_tensors.refresh()
+        self._compiled_adam.refresh()
         return self._compiled_update
-
-    def _update_optimizers(self) -> list[th.optim.Optimizer]:
-        optimizers = [self.policy.model_optimizer, self.policy.critic_optimizer, self.actor.optimizer]
-        return optimizers + ([self.ent_coef_optimizer] if self.ent_coef_optimizer is not None else [])
 
     @property
     def update_is_compiled(self) -> bool:
@@ -754,7 +753,7 @@ class EPR(OffPolicyAlgorithm):
             ent_coef_loss = -(self.log_ent_coef * (log_prob + float(self.target_entropy)).detach()).mean()
             logs.add("ent_coef_loss", ent_coef_loss.detach())
             if th.compiler.is_compiling():  # inside compile_update's step: the same Adam step, traceable
-                adam_step(ent_coef_loss, [self.ent_coef_optimizer], self._learning_rate_tensors)
+                self._compiled_adam.step(ent_coef_loss, "ent_coef")
                 logs.add("ent_coef", ent_coef.detach().reshape(()))
                 return ent_coef
             self.ent_coef_optimizer.zero_grad()
@@ -811,7 +810,7 @@ class EPR(OffPolicyAlgorithm):
     def representation_and_critic_step(self, loss: th.Tensor) -> None:
         """One step of f, g (and the shared features extractor) and the critic heads on eq. 18 + the TD loss."""
         if th.compiler.is_compiling():  # inside compile_update's step: the same Adam steps, traceable
-            adam_step(loss, [self.policy.model_optimizer, self.policy.critic_optimizer], self._learning_rate_tensors)
+            self._compiled_adam.step(loss, "model", "critic")
             return
         self.policy.model_optimizer.zero_grad()
         self.policy.critic_optimizer.zero_grad()
@@ -855,7 +854,7 @@ class EPR(OffPolicyAlgorithm):
     def actor_step(self, loss: th.Tensor) -> None:
         """One step of the actor."""
         if th.compiler.is_compiling():  # inside compile_update's step: the actor's parameters only
-            adam_step(loss, [self.actor.optimizer], self._learning_rate_tensors)
+            self._compiled_adam.step(loss, "actor")
             return
         self.actor.optimizer.zero_grad()
         loss.backward()
@@ -1140,7 +1139,7 @@ class EPR(OffPolicyAlgorithm):
     # ------------------------------------------------------------------ saving
     def _excluded_save_params(self) -> list[str]:
         excluded = ["actor", "critic", "critic_target", "_rollout_window", "_elliptical_bonus", "_offline_source"]
-        excluded += ["_compiled_update", "_learning_rate_tensors", "_compiled_beta"]  # rebuilt at train()
+        excluded += ["_compiled_update", "_compiled_adam", "_compiled_beta"]  # rebuilt at train()
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
