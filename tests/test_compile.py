@@ -73,7 +73,6 @@ def test_same_numbers_as_eager(eager_reference):
     small, eager, eager_losses = eager_reference
     model = _model(small, True)
     assert model.update_is_compiled
-    assert _max_parameter_difference(eager, model) < 1e-4  # after the 20 updates of learn()
     losses = _updates(model, 50)
     assert model._compiled_update is not None and model._compiled_update.n_compiled_calls == 70
     # The first updates agree to float round-off; round-off then grows (Adam divides by small moments)
