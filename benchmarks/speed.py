@@ -29,6 +29,7 @@ import argparse
 import json
 import pathlib
 import statistics
+import sys
 import time
 from typing import Any
 
@@ -286,6 +287,9 @@ def compile_main(args: argparse.Namespace) -> None:
         "torch": th.__version__,
         "cpu": platform.processor() or platform.machine(),
         "load_average_at_start": os.getloadavg(),
+        # A fresh directory here means every compile time below is a cold compile (no inductor cache)
+        "inductor_cache_dir": os.environ.get("TORCHINDUCTOR_CACHE_DIR", "default (may be warm)"),
+        "command": " ".join(sys.argv),
     }
     equal = compiled_updates(args.device, args.rounds, args.updates, {}, "defaults (f, g 256x2, d=64, n=256)")
     equal.pop("models")
