@@ -87,6 +87,9 @@ class _AdamGroup:
         self.exp_avgs = [state["exp_avg"] for state in states]
         self.exp_avg_sqs = [state["exp_avg_sq"] for state in states]
         self.max_exp_avg_sqs = [state["max_exp_avg_sq"] for state in states] if group["amsgrad"] else []
+        for param, state in zip(self.params, states, strict=True):
+            if state["step"].device != param.device:  # a CPU step counter (unfused Adam) would keep CUDA graphs off
+                state["step"] = state["step"].to(param.device)
         self.steps = [state["step"] for state in states]
         self.lr = th.tensor(float(group["lr"]), device=self.params[0].device)  # filled by refresh(): no recompile
         self.options: dict[str, Any] = dict(
@@ -207,13 +210,19 @@ class CompiledUpdate:
     and every call from then on runs the eager step: a model saved with ``compile_update`` still trains anywhere.
     An error after the compiled step has run once is raised (it is not a missing compiler).
 
+    With CUDA graphs (``mode="reduce-overhead"`` or ``"max-autotune"``), each call starts a new CUDA-graph step
+    and its outputs are copied by ``copy_outputs`` (a replay overwrites the previous replay's outputs).
+
     :param step: the eager gradient step
     :param kwargs: the ``torch.compile`` arguments
+    :param copy_outputs: copies the step's outputs (used with CUDA graphs)
     """
 
-    def __init__(self, step: Callable[..., Any], kwargs: dict[str, Any]):
+    def __init__(self, step: Callable[..., Any], kwargs: dict[str, Any], copy_outputs: Callable[[Any], Any] | None = None):
         self.step = step
         self.kwargs = kwargs
+        self.cuda_graphs = kwargs.get("mode") in ("reduce-overhead", "max-autotune")
+        self.copy_outputs = copy_outputs
         self.compiled: Callable[..., Any] | None = None
         self.fell_back = False
         self.n_compiled_calls = 0
@@ -237,7 +246,11 @@ class CompiledUpdate:
             return self.step(*args)
         try:
             with _compiler_settings():
+                if self.cuda_graphs:
+                    th.compiler.cudagraph_mark_step_begin()
                 result = self.compiled(*args)
+                if self.cuda_graphs and self.copy_outputs is not None:
+                    result = self.copy_outputs(result)
         except Exception as error:
             if self.n_compiled_calls > 0:
                 raise

@@ -127,6 +127,13 @@ class _TrainLogs:
     def add_bonus(self, bonus: th.Tensor) -> None:
         self.bonuses.append(bonus.detach().reshape(-1))
 
+    def cloned(self) -> "_TrainLogs":
+        """A copy with copied tensors (a CUDA-graph replay overwrites the previous replay's outputs)."""
+        copy = _TrainLogs()
+        copy.values = {name: [value.clone() for value in values] for name, values in self.values.items()}
+        copy.bonuses = [bonus.clone() for bonus in self.bonuses]
+        return copy
+
     def extend(self, other: "_TrainLogs") -> None:
         """Append the values of ``other`` (one gradient step's) to these."""
         for name, values in other.values.items():
@@ -670,7 +677,7 @@ class EPR(OffPolicyAlgorithm):
                 optimizers["ent_coef"] = self.ent_coef_optimizer
             self._compiled_adam = CompiledAdam(optimizers)  # creates Adam's state now (the step only updates it)
             self._compiled_beta = th.zeros((), device=self.device)
-            self._compiled_update = CompiledUpdate(self.gradient_step, kwargs)
+            self._compiled_update = CompiledUpdate(self.gradient_step, kwargs, copy_outputs=_TrainLogs.cloned)
         self._compiled_adam.refresh()
         return self._compiled_update
 
