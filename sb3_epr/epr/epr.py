@@ -1,7 +1,8 @@
 """
 EPR: Energy-based Predictive Representations, as an SB3 off-policy algorithm.
 
-:meth:`EPR.train` is Algorithm 1 (steps 4-7); each gradient step runs these named steps, in this order:
+:meth:`EPR.train` is Algorithm 1 (steps 4-7); each gradient step (:meth:`EPR.gradient_step`, which
+``compile_update`` compiles whole, see :mod:`sb3_epr.common.compiled_update`) runs these named steps, in this order:
 
 1. :meth:`EPR.representation_loss`: f~ = f(x_t, a_t)/||f|| from the online f, g(o_{t+1}) and the negatives
    g(o_i) -> eq. 18 (:func:`sb3_epr.epr.policies.representation_loss`);
