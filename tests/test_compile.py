@@ -15,6 +15,8 @@ import torch as th
 import sb3_epr.common.compiled_update as compiled_update
 from sb3_epr import EPR
 
+pytestmark = pytest.mark.compile  # every test here: deselect them with -m "not compile"
+
 LOSSES = ("train/critic_loss", "train/actor_loss", "train/representation_loss", "train/ent_coef", "train/ent_coef_loss")
 
 
