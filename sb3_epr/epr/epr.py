@@ -20,9 +20,13 @@ One gradient step of :meth:`EPR.train` (Algorithm 1, steps 4-7), in the order th
 
 import io
 import json
+import os
 import pathlib
+import stat
+import uuid
+import warnings
 import zipfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
 
@@ -66,6 +70,36 @@ def _frozen(*modules: nn.Module) -> Iterator[None]:
     finally:
         for param in params:
             param.requires_grad_(True)
+
+
+def _atomic_write(
+    path: str | pathlib.Path | io.BufferedIOBase, suffix: str, write: Callable[[pathlib.Path | io.BufferedIOBase], None]
+) -> None:
+    """
+    Run ``write`` on a temporary file next to ``path`` (SB3's naming: ``.<suffix>`` added when the path has none),
+    flush it to disk, then ``os.replace`` it onto the final path. On any error the temporary file is removed and the
+    file at ``path``, if any, is left as it was. Streams are written directly.
+    """
+    if not isinstance(path, str | pathlib.Path):
+        write(path)
+        return
+    final = pathlib.Path(path)
+    if final.suffix == "":
+        final = final.with_name(f"{final.name}.{suffix}")
+    if final.is_dir():
+        raise IsADirectoryError(f"Cannot save to {final}: it is a folder")
+    final.parent.mkdir(parents=True, exist_ok=True)
+    temporary = final.with_name(f".{final.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        write(temporary)
+        with open(temporary, "rb+") as written:
+            os.fsync(written.fileno())
+        if final.exists():
+            os.chmod(temporary, stat.S_IMODE(final.stat().st_mode))
+        os.replace(temporary, final)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
 
 
 def _policy_module(data: dict[str, Any]) -> str:
@@ -456,7 +490,33 @@ class EPR(OffPolicyAlgorithm):
         :param deterministic: Whether or not to return deterministic actions.
         :return: the model's action and the next state (the window)
         """
+        self._warn_if_history_dropped(state, episode_start)
         return self.policy.predict(observation, state, episode_start, deterministic)
+
+    # predict() called without a state by the previous call / the warning below already shown (per model, not saved)
+    _previous_predict_without_state: bool = False
+    _warned_predict_without_state: bool = False
+
+    def _warn_if_history_dropped(self, state: Any, episode_start: np.ndarray | None) -> None:
+        """Warn once per model when ``predict`` is called again without ``state`` while L > 1 (the window is lost)."""
+        without_state = state is None and not (episode_start is not None and bool(np.all(episode_start)))
+        if (
+            without_state
+            and self._previous_predict_without_state
+            and self.history_length > 1
+            and not self._warned_predict_without_state
+        ):
+            self._warned_predict_without_state = True
+            warnings.warn(
+                f"EPR.predict() was called again without a state, with history_length={self.history_length}: each such "
+                "call acts on a fresh window that holds only the current observation, so the history is dropped. "
+                "Pass the state returned by the previous call and episode_start, as evaluate_policy does: "
+                "`action, state = model.predict(obs, state=state, episode_start=episode_start)` "
+                "(this warning is shown once per model).",
+                UserWarning,
+                stacklevel=3,
+            )
+        self._previous_predict_without_state = without_state
 
     # ------------------------------------------------------------------ learning
     def _representation_step(self) -> th.Tensor:
@@ -680,7 +740,33 @@ class EPR(OffPolicyAlgorithm):
     # ------------------------------------------------------------------ saving
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "actor", "critic", "critic_target", "_rollout_window", "reward_bonus",
-                "value_penalty"]
+                "value_penalty", "_previous_predict_without_state", "_warned_predict_without_state"]
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        Save the model in a zip file (see ``BaseAlgorithm.save``), atomically: the zip is written to a temporary file
+        in the same folder, which then replaces ``path``, so a failed save (full disk, crash) never destroys the
+        previous file at ``path``.
+
+        :param path: where to save (``.zip`` is added when the path has no suffix), or an open binary stream
+        :param exclude: name of parameters that should be excluded in addition to the default ones
+        :param include: name of parameters that might be excluded but should be included anyway
+        """
+        _atomic_write(path, "zip", lambda target: super(EPR, self).save(target, exclude=exclude, include=include))
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """
+        Save the replay buffer as a pickle file (see ``OffPolicyAlgorithm.save_replay_buffer``), atomically like
+        :meth:`save`.
+
+        :param path: where to save (``.pkl`` is added when the path has no suffix), or an open binary stream
+        """
+        _atomic_write(path, "pkl", super().save_replay_buffer)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "policy.critic_optimizer", "policy.model_optimizer"]
