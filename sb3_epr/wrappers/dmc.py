@@ -28,16 +28,15 @@ The same 3 dims would be the last ones with dm_control's own key order (``veloci
 """
 
 import functools
-import os
 from typing import Any, SupportsFloat
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.registration import register
 from gymnasium.wrappers import DtypeObservation, FlattenObservation, TransformReward
+
+from sb3_epr.wrappers.extras import choose_mujoco_gl, import_extra
 
 # ``<domain>-<task>`` of the registered dense tasks
 DMC_TASKS: tuple[str, ...] = (
@@ -137,9 +136,12 @@ def make_dmc_env(
     :param render_mode: Render mode passed to Shimmy (``None`` or ``"rgb_array"``)
     :param kwargs: Other kwargs for ``gym.make("dm_control/...")`` (e.g. ``task_kwargs``, ``render_kwargs``)
     :return: The env
+    :raises ImportError: naming the ``dmc`` extra when Shimmy or dm_control is not installed
     """
-    import shimmy
-
+    # dm_control picks its OpenGL backend when it is imported: MUJOCO_GL=egl unless the user set it
+    choose_mujoco_gl()
+    shimmy = import_extra("shimmy", f"DMC {domain_task}")
+    import_extra("dm_control", f"DMC {domain_task}")
     gym.register_envs(shimmy)
     env = gym.make(f"dm_control/{domain_task}-v0", render_mode=render_mode, **kwargs)
     assert isinstance(env.observation_space, spaces.Dict)

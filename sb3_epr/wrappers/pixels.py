@@ -1,13 +1,16 @@
 """
 Image-based goal-reaching envs: Gymnasium-Robotics ``FetchReach-v4`` and Meta-World ``reach-v3``.
 
-Each step the env is rendered once (offscreen, ``MUJOCO_GL=egl`` by default, fixed camera, ``width`` x ``height``
+Each step the env is rendered once (offscreen, fixed camera, ``width`` x ``height``
 set at construction, no resizing) with :class:`gymnasium.wrappers.AddRenderObservation`, and the frame is returned
 channel-first ``uint8``:
 
 - ``FetchReachPixels-v4`` / ``MetaWorldReachPixels-v3``: ``Dict({"image": Box(0, 255, (3, H, W), uint8),
   "goal": Box(-inf, inf, (3,), float32)})`` (for ``MultiInputPolicy``)
 - ``FetchReachPixelsImage-v4`` / ``MetaWorldReachPixelsImage-v3``: ``Box(0, 255, (3, H, W), uint8)`` (``CnnPolicy``)
+
+The OpenGL backend is chosen when the env is made (:func:`sb3_epr.wrappers.extras.choose_mujoco_gl`):
+``MUJOCO_GL`` as the user set it, ``egl`` (headless) if unset. Importing ``sb3_epr`` leaves ``MUJOCO_GL`` alone.
 
 The default size is 84x84 (``gym.make(env_id, width=32, height=32)`` to change it).
 
@@ -26,17 +29,16 @@ By default (``fast_render=True``) multisampling, shadows and reflections are dis
 The Meta-World corner cameras render upside down, the frames are flipped vertically (``flip_vertical=True``).
 """
 
-import os
 from collections.abc import Callable
 from typing import Any, SupportsFloat
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.registration import register
 from gymnasium.wrappers import AddRenderObservation
+
+from sb3_epr.wrappers.extras import choose_mujoco_gl, import_extra
 
 DEFAULT_IMAGE_SIZE: int = 84
 # Closer view than Gymnasium-Robotics' default one (distance 2.5), so that the arm is visible at 84x84
@@ -304,8 +306,8 @@ def make_fetch_reach_pixels_env(
     :return: The env
     """
     _check_render_mode(render_mode)
-    import gymnasium_robotics
-
+    choose_mujoco_gl()
+    gymnasium_robotics = import_extra("gymnasium_robotics", "FetchReachPixels")
     gym.register_envs(gymnasium_robotics)
     env = gym.make(
         "FetchReach-v4",
@@ -350,7 +352,8 @@ def make_metaworld_pixels_env(
     :return: The env
     """
     _check_render_mode(render_mode)
-    import metaworld  # noqa: F401  (registers Meta-World/MT1)
+    choose_mujoco_gl()
+    import_extra("metaworld", "MetaWorldReachPixels")  # registers Meta-World/MT1
 
     env = gym.make(
         "Meta-World/MT1",

@@ -33,7 +33,10 @@ Masked by default (:data:`DEFAULT_MASKED_TERMS`): ``qvel`` and ``cvel``.
 
 The masked-velocity envs are registered as ``<Name>NoVel-v5`` (e.g. ``HalfCheetahNoVel-v5``), see
 :func:`register_no_vel_envs`. The classic-control ``NoVel`` envs (``PendulumNoVel-v1``, ``CartPoleNoVel-v1``, ...)
-are the ones registered by ``rl_zoo3.import_envs``.
+are registered here too (:func:`register_classic_no_vel_envs`), with the same ids and the same masks as
+``rl_zoo3.import_envs`` (:data:`CLASSIC_VELOCITY_INDICES` is rl-zoo3's ``MaskVelocityWrapper.velocity_indices``),
+but without importing rl-zoo3, which stays an optional extra. Importing ``rl_zoo3.import_envs`` afterwards
+re-registers the same ids with rl-zoo3's own, equivalent, entry points.
 """
 
 from collections.abc import Sequence
@@ -74,6 +77,17 @@ NO_VEL_MUJOCO_ENVS: tuple[str, ...] = (
     "InvertedDoublePendulum-v5",
     "Reacher-v5",
 )
+
+
+# Classic-control envs and their velocity entries, as in rl-zoo3's ``MaskVelocityWrapper.velocity_indices``
+CLASSIC_VELOCITY_INDICES: dict[str, tuple[int, ...]] = {
+    "CartPole-v1": (1, 3),
+    "MountainCar-v0": (1,),
+    "MountainCarContinuous-v0": (1,),
+    "Pendulum-v1": (2,),
+    "LunarLander-v3": (2, 3, 5),
+    "LunarLanderContinuous-v3": (2, 3, 5),
+}
 
 
 def _no_vel_id(env_id: str) -> str:
@@ -236,5 +250,57 @@ def register_no_vel_envs() -> list[str]:
         new_id = _no_vel_id(env_id)
         if new_id not in gym.registry:
             register(id=new_id, entry_point="sb3_epr.wrappers.pomdp:make_no_vel_env", kwargs={"env_id": env_id})
+        ids.append(new_id)
+    return ids
+
+
+class MaskVelocityWrapper(gym.ObservationWrapper):
+    """
+    Zero the velocity entries of a classic-control env (the observation multiplied by a 0/1 mask), like
+    :class:`rl_zoo3.wrappers.MaskVelocityWrapper`, whose indices it uses (:data:`CLASSIC_VELOCITY_INDICES`).
+
+    :param env: One of the envs of :data:`CLASSIC_VELOCITY_INDICES`
+    """
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        spec = env.unwrapped.spec
+        env_id = spec.id if spec is not None else None
+        if env_id not in CLASSIC_VELOCITY_INDICES:
+            raise NotImplementedError(
+                f"Velocity masking is not implemented for {env_id}: expected one of {sorted(CLASSIC_VELOCITY_INDICES)}"
+            )
+        self.mask = np.ones_like(env.observation_space.sample())
+        self.mask[list(CLASSIC_VELOCITY_INDICES[env_id])] = 0
+        self.masked_indices = np.flatnonzero(self.mask == 0)
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        return observation * self.mask
+
+
+def make_classic_no_vel_env(env_id: str, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
+    """
+    Create a masked-velocity classic-control env (entry point of ``PendulumNoVel-v1``, ``CartPoleNoVel-v1``, ...).
+
+    :param env_id: Id of the original env, e.g. ``"Pendulum-v1"``
+    :param render_mode: Render mode of the original env
+    :param kwargs: Passed to ``gym.make(env_id, ...)``
+    :return: The wrapped env
+    """
+    return MaskVelocityWrapper(gym.make(env_id, render_mode=render_mode, **kwargs))
+
+
+def register_classic_no_vel_envs() -> list[str]:
+    """
+    Register rl-zoo3's classic ``NoVel`` ids (``PendulumNoVel-v1``, ...) for :data:`CLASSIC_VELOCITY_INDICES`,
+    without importing rl-zoo3 (idempotent; an id already registered, by rl-zoo3 or before, is left as it is).
+
+    :return: The list of ids (registered now or before)
+    """
+    ids = []
+    for env_id in CLASSIC_VELOCITY_INDICES:
+        new_id = _no_vel_id(env_id)
+        if new_id not in gym.registry:
+            register(id=new_id, entry_point="sb3_epr.wrappers.pomdp:make_classic_no_vel_env", kwargs={"env_id": env_id})
         ids.append(new_id)
     return ids
