@@ -22,8 +22,9 @@ seeds' scores with a 95% stratified bootstrap confidence interval; the aggregate
 gap over envs of min-max normalised scores; and the probability of improvement of EPR over each peer on their
 shared envs. A run's score is its mean deterministic return over its last ``--final-evals`` evaluations (the paper
 averages the last 4). It writes ``<out>/compare.json``, ``<out>/compare.md`` (the table), and PNGs: learning curves
-(IQM over seeds, 95% CI), aggregate metrics and probability of improvement. ``--readme README.md`` copies the table
-into the README between ``<!-- compare:start -->`` and ``<!-- compare:end -->``.
+(IQM over seeds, 95% CI), aggregate metrics and probability of improvement. ``--docs-page`` copies the table into
+the docs' benchmarks page (or ``--docs-page PATH`` into PATH; ``--readme PATH`` is an alias) between
+``<!-- compare:start -->`` and ``<!-- compare:end -->``.
 """
 
 import argparse
@@ -43,6 +44,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "compare"
 CONFIGS = ROOT / "zoo_configs"
 README_START, README_END = "<!-- compare:start -->", "<!-- compare:end -->"
+DOCS_PAGE = ROOT / "docs" / "guide" / "benchmarks.md"
 
 
 @dataclass(frozen=True)
@@ -491,7 +493,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--ship-code", action="store_true", help="cluster: upload this checkout as Ray working_dir")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
     parser.add_argument("--out", type=pathlib.Path, default=RESULTS, help="results folder")
-    parser.add_argument("--readme", type=pathlib.Path, default=None, help="copy the table into this README")
+    parser.add_argument("--docs-page", "--readme", dest="docs_page", type=pathlib.Path, nargs="?", const=DOCS_PAGE,
+                        default=None, help=f"copy the table into this page between the compare markers ({DOCS_PAGE})")
     parser.add_argument("--verbose", action="store_true", help="show the runs' output")
     return parser.parse_args(argv)
 
@@ -535,7 +538,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     timings["plots_s"] = time.perf_counter() - plot_start
     total_wall = time.perf_counter() - start
     report = {
-        "config": {k: v for k, v in vars(args).items() if k not in ("out", "readme")},
+        "config": {k: v for k, v in vars(args).items() if k not in ("out", "docs_page")},
         "summary": summary,
         "runs": results,
         "wall_s": {
@@ -546,8 +549,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         },
     }
     (out / "compare.json").write_text(json.dumps(report, indent=1, default=str))
-    if args.readme is not None:
-        update_readme(args.readme, table)
+    if args.docs_page is not None:
+        update_readme(args.docs_page, table)
     print()
     print(table)
     print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}, " + ", ".join(str(p) for p in paths))
