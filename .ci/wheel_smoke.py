@@ -3,7 +3,7 @@ Smoke test of an installed wheel (run by .ci/wheel_smoke.sh from a folder outsid
 
 It checks what a user of ``pip install sb3_epr`` meets: the package imports from site-packages (not the checkout),
 ships py.typed and its zoo configs, trains EPR on a POMDP with gradient steps, and a saved model loads and acts with
-its history state as the original does.
+its history state as the original does. (.ci/wheel_smoke.sh checks the archives' file lists afterwards.)
 """
 
 import os
@@ -20,9 +20,6 @@ checkout = pathlib.Path(os.environ["SB3_EPR_CHECKOUT"]).resolve()
 package = pathlib.Path(sb3_epr.__file__).resolve().parent
 assert checkout not in package.parents, f"sb3_epr was imported from the checkout ({package}), not from the wheel"
 assert pathlib.Path.cwd().resolve() != checkout and checkout not in pathlib.Path.cwd().resolve().parents
-SHIPPED = ("py.typed", "version.txt", "zoo_configs/epr.yml", "zoo_configs/epr_paper.yml", "zoo_configs/benchmark/sac.yml")
-for shipped in SHIPPED:
-    assert (package / shipped).is_file(), f"the wheel does not ship sb3_epr/{shipped}"
 print(f"sb3_epr {sb3_epr.__version__} from {package}")
 
 model = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=4, learning_starts=100, batch_size=32, seed=0)
