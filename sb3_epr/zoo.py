@@ -67,11 +67,12 @@ def resolve_config(name: str) -> str:
     The ``--conf-file`` to hand to rl-zoo3: ``name`` itself if it is a file, else the shipped config it names.
 
     ``epr_paper``, ``epr_paper.yml``, ``zoo_configs/epr_paper.yml`` and ``benchmark/sac`` all name files of
-    :data:`CONFIG_DIR`. A name that is neither a file nor a shipped config is passed on unchanged (rl-zoo3 also
-    accepts a Python module), and rl-zoo3 reports it.
+    :data:`CONFIG_DIR`. A dotted name without a YAML suffix that names no file is passed on unchanged (rl-zoo3 also
+    accepts a Python module, e.g. ``hyperparams.python.my_config``).
 
     :param name: the value given to ``--conf-file``
     :return: the path or name for rl-zoo3
+    :raises FileNotFoundError: when ``name`` is a YAML or plain name that is neither a file nor a shipped config
     """
     if pathlib.Path(name).is_file():
         return name
@@ -88,6 +89,10 @@ def resolve_config(name: str) -> str:
         shipped = CONFIG_DIR / candidate
         if shipped.is_file():
             return str(shipped)
+    if relative.suffix in CONFIG_SUFFIXES or "." not in name:
+        raise FileNotFoundError(
+            f"--conf-file {name}: no such file, and no shipped config of that name (shipped: {', '.join(shipped_configs())})"
+        )
     return name
 
 

@@ -135,7 +135,8 @@ def test_conf_file_short_names_resolve_to_the_shipped_config(name, tmp_path, mon
     monkeypatch.chdir(tmp_path)  # outside the checkout
     expected = zoo.CONFIG_DIR / "epr_paper.yml"
     if name.endswith(".yaml"):
-        assert zoo.resolve_config(name) == name  # no such shipped file: rl-zoo3 reports it
+        with pytest.raises(FileNotFoundError, match=r"no shipped config of that name.*epr_paper"):
+            zoo.resolve_config(name)  # no such file
         return
     assert pathlib.Path(zoo.resolve_config(name)) == expected
     arguments = zoo._zoo_arguments("train", ["--env", "Pendulum-v1", "--conf-file", name])
@@ -153,6 +154,24 @@ def test_conf_file_that_exists_is_kept_and_the_default_is_shipped(tmp_path, monk
     arguments = zoo._zoo_arguments("train", ["--env", "Pendulum-v1"])
     assert arguments[arguments.index("--conf-file") + 1] == str(zoo.DEFAULT_CONFIG)
     assert zoo.DEFAULT_CONFIG.is_file()
+    assert zoo.resolve_config("hyperparams.python.my_config") == "hyperparams.python.my_config"  # a module for rl-zoo3
+    with pytest.raises(FileNotFoundError, match="epr_papr"):
+        zoo.resolve_config("epr_papr")
+
+
+def test_launcher_without_the_zoo_extra_names_it():
+    code = (
+        "import sys\n"
+        "class Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] == 'rl_zoo3':\n"
+        "            raise ModuleNotFoundError(name, name=name)\n"
+        "sys.meta_path.insert(0, Block())\n"
+        "import sb3_epr.zoo\n"
+    )
+    result = run_python(code)
+    assert result.returncode != 0
+    assert 'pip install "sb3_epr[zoo]"' in result.stderr, result.stderr[-2000:]
 
 
 def test_every_package_folder_has_an_init():
