@@ -174,10 +174,26 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     return {**spec, **read_evaluations(log_folder, spec), "wall_s": wall, "host": platform.node()}
 
 
+def portable_path(path: str | None) -> str | None:
+    """
+    A config path as the checkout names it: ``zoo_configs/...`` for a file in a checkout's ``zoo_configs`` folder
+    (this one or another: a stored run with ``/old/checkout/zoo_configs/epr.yml`` matches ``zoo_configs/epr.yml``),
+    the path itself otherwise. Stored runs then stay valid in any checkout.
+    """
+    if path is None:
+        return None
+    parts = pathlib.Path(path).parts
+    if "zoo_configs" in parts:
+        return str(pathlib.Path(*parts[len(parts) - 1 - parts[::-1].index("zoo_configs") :]))
+    return str(path)
+
+
 def protocol(spec: dict[str, Any]) -> dict[str, Any]:
-    """What a stored run must match to be reused."""
+    """What a stored run must match to be reused (the EPR config path relative to the checkout)."""
     keys = ("algo", "env", "seed", "steps", "eval_freq", "eval_episodes", "epr_config", "params")
-    return {key: spec.get(key) for key in keys}
+    values = {key: spec.get(key) for key in keys}
+    values["epr_config"] = portable_path(values["epr_config"])
+    return values
 
 
 def run_result(record: dict[str, Any]) -> RunResult:
@@ -234,7 +250,7 @@ def run_grid(
         path = runs_dir / f"{key}.json"
         if path.exists():
             stored = load_run(path)
-            if stored.config == protocol(spec):
+            if protocol(stored.config) == protocol(spec):
                 results[key] = stored
                 continue
         todo.append(spec)

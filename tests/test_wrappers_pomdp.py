@@ -127,9 +127,12 @@ def test_register_envs_idempotent() -> None:
     for env_id in NO_VEL_IDS:
         assert env_id in ids
         assert gym.spec(env_id).entry_point == "sb3_epr.wrappers.pomdp:make_no_vel_env"
-    # Classic NoVel envs come from RL Zoo, not re-registered here
+    # The classic NoVel ids carry rl-zoo3's names and masks: registered by sb3_epr (a string entry point) until
+    # rl-zoo3 is imported and registers its own wrapper under the same id; they are not in the MuJoCo list
     assert "PendulumNoVel-v1" not in ids
-    assert "rl_zoo3" in str(gym.spec("PendulumNoVel-v1").entry_point.__module__)
+    entry_point = gym.spec("PendulumNoVel-v1").entry_point
+    module = entry_point if isinstance(entry_point, str) else entry_point.__module__
+    assert module.startswith(("sb3_epr.wrappers", "rl_zoo3")), module
     env = gym.make("PendulumNoVel-v1")
     obs, _ = env.reset(seed=0)
     assert obs[2] == 0.0

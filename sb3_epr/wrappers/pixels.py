@@ -66,7 +66,7 @@ def fetch_gripper_position(env: gym.Env) -> np.ndarray:
     :return: The gripper (``robot0:grip`` site) position (3,), i.e. ``achieved_goal`` for FetchReach
     """
     base: Any = env.unwrapped
-    return np.asarray(base._utils.get_site_xpos(base.model, base.data, "robot0:grip"), dtype=np.float64).copy()
+    return np.asarray(base.data.site("robot0:grip").xpos, dtype=np.float64).copy()  # MuJoCo's named access
 
 
 def metaworld_goal(env: gym.Env) -> np.ndarray:

@@ -95,8 +95,22 @@ def _no_vel_id(env_id: str) -> str:
     return f"{name}NoVel-v{version}"
 
 
-def _exclude_flag(env: Any) -> bool:
-    return bool(env._exclude_current_positions_from_observation)
+def _structure(env: Any) -> dict[str, int]:
+    """The public ``observation_structure`` of a Gymnasium MuJoCo ``v5`` env (sizes of its observation's parts)."""
+    structure = getattr(env, "observation_structure", None)
+    if not isinstance(structure, dict):
+        raise NotImplementedError(f"{type(env).__name__} has no observation_structure: not a Gymnasium MuJoCo v5 env")
+    return structure
+
+
+def _skipped_qpos(env: Any) -> int:
+    """How many positions the observation leaves out (``exclude_current_positions_from_observation``)."""
+    return int(_structure(env).get("skipped_qpos", 0))
+
+
+def _included(env: Any, part: str) -> bool:
+    """Whether the observation holds ``part`` (``include_<part>_in_observation``)."""
+    return int(_structure(env).get(part, 0)) > 0
 
 
 def observation_layout(env: gym.Env) -> list[tuple[str, int]]:
@@ -130,23 +144,23 @@ def observation_layout(env: gym.Env) -> list[tuple[str, int]]:
 
     layout: list[tuple[str, int]]
     if isinstance(base, half_cheetah_v5.HalfCheetahEnv | hopper_v5.HopperEnv | walker2d_v5.Walker2dEnv):
-        layout = [("qpos", nq - 1 * _exclude_flag(base)), ("qvel", nv)]
+        layout = [("qpos", nq - _skipped_qpos(base)), ("qvel", nv)]
     elif isinstance(base, swimmer_v5.SwimmerEnv):
-        layout = [("qpos", nq - 2 * _exclude_flag(base)), ("qvel", nv)]
+        layout = [("qpos", nq - _skipped_qpos(base)), ("qvel", nv)]
     elif isinstance(base, ant_v5.AntEnv):
         layout = [
-            ("qpos", nq - 2 * _exclude_flag(base)),
+            ("qpos", nq - _skipped_qpos(base)),
             ("qvel", nv),
-            ("cfrc_ext", 6 * (nbody - 1) * bool(base._include_cfrc_ext_in_observation)),
+            ("cfrc_ext", 6 * (nbody - 1) * _included(base, "cfrc_ext")),
         ]
     elif isinstance(base, humanoid_v5.HumanoidEnv):
         layout = [
-            ("qpos", nq - 2 * _exclude_flag(base)),
+            ("qpos", nq - _skipped_qpos(base)),
             ("qvel", nv),
-            ("cinert", 10 * (nbody - 1) * bool(base._include_cinert_in_observation)),
-            ("cvel", 6 * (nbody - 1) * bool(base._include_cvel_in_observation)),
-            ("qfrc_actuator", (nv - 6) * bool(base._include_qfrc_actuator_in_observation)),
-            ("cfrc_ext", 6 * (nbody - 1) * bool(base._include_cfrc_ext_in_observation)),
+            ("cinert", 10 * (nbody - 1) * _included(base, "cinert")),
+            ("cvel", 6 * (nbody - 1) * _included(base, "cvel")),
+            ("qfrc_actuator", (nv - 6) * _included(base, "qfrc_actuator")),
+            ("cfrc_ext", 6 * (nbody - 1) * _included(base, "cfrc_ext")),
         ]
     elif isinstance(base, inverted_pendulum_v5.InvertedPendulumEnv):
         layout = [("qpos", nq), ("qvel", nv)]
