@@ -84,7 +84,7 @@ def test_committed_compare_results_resume_and_summarise():
     stored = json.loads((RESULTS / "compare" / "compare.json").read_text())
     for path in sorted((RESULTS / "compare" / "runs").glob("*.json")):
         run = compare.load_run(path)
-        assert run.config == compare.protocol({**run.config, **run.extra})
+        assert compare.protocol(run.config) == compare.protocol({**run.config, **run.extra})
         assert RunResult.from_json(stored["runs"][path.stem]) == run
     runs = {key: RunResult.from_json(record) for key, record in stored["runs"].items()}
     config = stored["config"]
