@@ -46,7 +46,7 @@ def sac(env: Any, seed: int) -> BaseAlgorithm:
     return SAC("MlpPolicy", env, seed=seed, learning_starts=1000, policy_kwargs=dict(net_arch=WIDTHS))
 
 
-def epr(history_length: int, critic_trains_encoder: bool) -> Callable[[Any, int], BaseAlgorithm]:
+def epr(history_length: int, critic_trains_encoder: bool, compile_update: bool = False) -> Callable[[Any, int], BaseAlgorithm]:
     def make(env: Any, seed: int) -> BaseAlgorithm:
         return EPR(
             "MlpPolicy",
@@ -54,6 +54,7 @@ def epr(history_length: int, critic_trains_encoder: bool) -> Callable[[Any, int]
             seed=seed,
             history_length=history_length,
             critic_trains_encoder=critic_trains_encoder,
+            compile_update=compile_update,
         )
 
     return make
@@ -69,6 +70,9 @@ RUNS: dict[str, tuple[str, Callable[[gym.Env], gym.Env] | None, Callable[[Any, i
     "pendulum/epr_detached": ("Pendulum-v1", None, epr(1, False)),
     "pendulum/sac": ("Pendulum-v1", None, sac),
     "novel/epr_L4_joint": ("PendulumNoVel-v1", None, epr(4, True)),
+    # compile_update=True: the same runs with the compiled gradient step (issue 13's "same returns as eager")
+    "pendulum/epr_joint_compiled": ("Pendulum-v1", None, epr(1, True, compile_update=True)),
+    "novel/epr_L4_joint_compiled": ("PendulumNoVel-v1", None, epr(4, True, compile_update=True)),
     "novel/sac": ("PendulumNoVel-v1", None, sac),
     "novel/sac_history4": ("PendulumNoVel-v1", history_wrapper, sac),
 }
