@@ -58,7 +58,12 @@ from benchmarks.protocol import (
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "compare"
 CONFIGS = ROOT / "zoo_configs"
-README_START, README_END = "<!-- compare:start -->", "<!-- compare:end -->"
+README_START, README_END = "<!-- compare:start -->", "<!-- compare:end -->"  # the default block's markers
+
+
+def block_markers(block: str) -> tuple[str, str]:
+    """The markers of a docs page's block ``block``: ``<!-- block:start -->`` and ``<!-- block:end -->``."""
+    return f"<!-- {block}:start -->", f"<!-- {block}:end -->"
 DOCS_PAGE = ROOT / "docs" / "guide" / "benchmarks.md"
 
 
@@ -476,13 +481,20 @@ def plot(
     return paths
 
 
-def update_readme(readme: pathlib.Path, table: str) -> None:
-    """Replace the text between the compare markers of ``readme`` by ``table``."""
+def update_readme(readme: pathlib.Path, table: str, block: str = "compare") -> None:
+    """
+    Replace the text between the markers of ``readme``'s block ``block`` by ``table``.
+
+    :param readme: the page
+    :param table: the new text of the block
+    :param block: the block's name (:func:`block_markers`); a page can hold several
+    """
+    opening, closing = block_markers(block)
     text = readme.read_text()
-    start, end = text.find(README_START), text.find(README_END)
+    start, end = text.find(opening), text.find(closing)
     if start < 0 or end < start:
-        raise ValueError(f"{readme} has no {README_START} ... {README_END} block")
-    readme.write_text(text[: start + len(README_START)] + "\n" + table + text[end:])
+        raise ValueError(f"{readme} has no {opening} ... {closing} block")
+    readme.write_text(text[: start + len(opening)] + "\n" + table + text[end:])
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -506,7 +518,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
     parser.add_argument("--out", type=pathlib.Path, default=RESULTS, help="results folder")
     parser.add_argument("--docs-page", "--readme", dest="docs_page", type=pathlib.Path, nargs="?", const=DOCS_PAGE,
-                        default=None, help=f"copy the table into this page between the compare markers ({DOCS_PAGE})")
+                        default=None, help=f"copy the table into this page between the block's markers ({DOCS_PAGE})")
+    parser.add_argument("--docs-block", default="compare", help="the block of --docs-page: <!-- NAME:start --> ... end")
     parser.add_argument("--verbose", action="store_true", help="show the runs' output")
     return parser.parse_args(argv)
 
@@ -550,7 +563,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     timings["plots_s"] = time.perf_counter() - plot_start
     total_wall = time.perf_counter() - start
     report = {
-        "config": {k: v for k, v in vars(args).items() if k not in ("out", "docs_page")},
+        "config": {k: v for k, v in vars(args).items() if k not in ("out", "docs_page", "docs_block")},
         "summary": summary,
         "runs": {key: run.to_json() for key, run in results.items()},
         "wall_s": {
@@ -562,7 +575,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     (out / "compare.json").write_text(json.dumps(report, indent=1, default=str))
     if args.docs_page is not None:
-        update_readme(args.docs_page, table)
+        update_readme(args.docs_page, table, args.docs_block)
     print()
     print(table)
     print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}, " + ", ".join(str(p) for p in paths))

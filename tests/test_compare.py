@@ -73,6 +73,20 @@ def test_numpy_statistics_match_rliable():
     np.testing.assert_allclose(compare.iqm(curves.reshape(-1, 11), axis=0), expected)
 
 
+def test_docs_page_blocks_are_replaced_one_at_a_time(tmp_path):
+    """A page holds several grids' tables; --docs-block picks which one a run rewrites."""
+    page = tmp_path / "page.md"
+    novel, mdp = compare.block_markers("novel"), compare.block_markers("mdp")
+    page.write_text(f"top\n{novel[0]}\nold novel\n{novel[1]}\nmiddle\n{mdp[0]}\nold mdp\n{mdp[1]}\nend\n")
+    compare.update_readme(page, "new mdp table\n", "mdp")
+    text = page.read_text()
+    assert "old novel" in text and "old mdp" not in text
+    assert f"{mdp[0]}\nnew mdp table\n{mdp[1]}\nend\n" in text
+    with pytest.raises(ValueError, match="compare_epr_gru:start"):
+        compare.update_readme(page, "x", "compare_epr_gru")
+    assert page.read_text() == text  # nothing written when the block is missing
+
+
 def test_two_run_grid_on_local_ray(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text(f"# title\n\n{compare.README_START}\nold\n{compare.README_END}\n\nafter\n")
