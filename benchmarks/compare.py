@@ -234,7 +234,11 @@ def load_run(path: pathlib.Path) -> RunResult:
 
 
 def run_grid(
-    specs: list[dict[str, Any]], out: pathlib.Path, args: argparse.Namespace, timings: dict[str, float] | None = None
+    specs: list[dict[str, Any]],
+    out: pathlib.Path,
+    args: argparse.Namespace,
+    timings: dict[str, float] | None = None,
+    run_missing: bool = True,
 ) -> dict[str, RunResult]:
     """
     Run the missing runs of ``specs`` on Ray and return every run's result (stored and new).
@@ -244,6 +248,7 @@ def run_grid(
     :param args: the command-line arguments (Ray address, CPUs, GPUs per run)
     :param timings: if given, receives ``ray_init_s``, ``runs_s`` (first submission to last result) and
         ``ray_shutdown_s``
+    :param run_missing: False: run nothing, return the stored runs only (``--stored-only``)
     :return: run key -> result
     """
     runs_dir = out / "runs"
@@ -260,6 +265,9 @@ def run_grid(
                 continue
         todo.append(spec)
     print(f"{len(specs)} runs in the grid, {len(results)} already done, {len(todo)} to run", flush=True)
+    if not run_missing and todo:
+        print(f"--stored-only: not running the {len(todo)} missing runs", flush=True)
+        return results
     if not todo:
         return results
 
@@ -407,13 +415,12 @@ def summarize(
 
 def markdown(summary: dict[str, Any], envs: list[str], labels: list[str], header: str) -> str:
     """The results table in Markdown."""
-    envs = [e for e in envs if e in summary["per_env"]]
     lines = [header, "", "| algorithm | " + " | ".join(envs) + " | aggregate IQM (normalised) | P(EPR > algo) | env steps/s |"]
     lines.append("|---" * (len(envs) + 4) + "|")
     for label in labels:
         cells = []
         for env_id in envs:
-            cell = summary["per_env"][env_id].get(label)
+            cell = summary["per_env"].get(env_id, {}).get(label)
             cells.append("—" if cell is None else f"{cell['iqm']:.1f} [{cell['ci'][0]:.1f}, {cell['ci'][1]:.1f}]")
         agg = summary["aggregate"].get(label)
         agg_text = "—" if agg is None else f"{agg['iqm']['value']:.2f} [{agg['iqm']['ci'][0]:.2f}, {agg['iqm']['ci'][1]:.2f}]"
@@ -521,6 +528,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         default=None, help=f"copy the table into this page between the block's markers ({DOCS_PAGE})")
     parser.add_argument("--docs-block", default="compare", help="the block of --docs-page: <!-- NAME:start --> ... end")
     parser.add_argument("--verbose", action="store_true", help="show the runs' output")
+    parser.add_argument("--stored-only", action="store_true",
+                        help="run nothing: summarise the stored runs (a grid that spans sessions, so far)")
     return parser.parse_args(argv)
 
 
@@ -542,7 +551,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     specs = [dict(algo=a, env=e, seed=s, **base) for a, e, s in grid(args.algos, args.envs, args.seeds)]
     timings: dict[str, float] = {}
-    results = run_grid(specs, out, args, timings)
+    results = run_grid(specs, out, args, timings, run_missing=not args.stored_only)
     grid_wall = time.perf_counter() - start
     results = {k: v for k, v in results.items() if k in {run_key(s["algo"], s["env"], s["seed"]) for s in specs}}
 
@@ -556,6 +565,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f"{args.final_evals} evaluations ({args.eval_episodes} episodes every {args.eval_freq} steps), after "
         f"{args.steps} env steps. Command: `python -m benchmarks.compare {command}`."
     )
+    if len(results) < len(specs):
+        header += (
+            f" **Unfinished grid: {len(results)} of its {len(specs)} runs are stored**; a cell shows — until all"
+            f" {len(args.seeds)} seeds of it are."
+        )
     table = markdown(summary, args.envs, labels, header)
     (out / "compare.md").write_text(table)
     plot_start = time.perf_counter()
@@ -563,7 +577,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     timings["plots_s"] = time.perf_counter() - plot_start
     total_wall = time.perf_counter() - start
     report = {
-        "config": {k: v for k, v in vars(args).items() if k not in ("out", "docs_page", "docs_block")},
+        "config": {k: v for k, v in vars(args).items() if k not in ("out", "docs_page", "docs_block", "stored_only")},
         "summary": summary,
         "runs": {key: run.to_json() for key, run in results.items()},
         "wall_s": {

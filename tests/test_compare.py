@@ -136,3 +136,15 @@ def test_two_run_grid_on_local_ray(tmp_path):
     assert "2 runs in the grid, 2 already done, 0 to run" in second.stdout
     assert "Started a local Ray instance" not in second.stdout + second.stderr
     assert {p.name: p.read_text() for p in (out / "runs").glob("*.json")} == stored
+
+    # --stored-only: a grid that is not finished (seed 1 never ran) is summarised from its stored runs, nothing runs
+    at = command.index("--seeds")
+    partial = [*command[:at], "--seeds", "0", "1", *command[at + 2 :]]
+    third = subprocess.run([*partial, "--stored-only"], cwd=tmp_path, capture_output=True, text=True, env=env, timeout=200)
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert "4 runs in the grid, 2 already done, 2 to run" in third.stdout and "not running the 2 missing runs" in third.stdout
+    assert "Started a local Ray instance" not in third.stdout + third.stderr
+    assert {p.name: p.read_text() for p in (out / "runs").glob("*.json")} == stored
+    partial_table = (out / "compare.md").read_text()
+    assert "Unfinished grid: 2 of its 4 runs are stored" in partial_table
+    assert "| EPR | — |" in partial_table and "| SAC | — |" in partial_table  # no cell has both seeds
