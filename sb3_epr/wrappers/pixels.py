@@ -16,9 +16,9 @@ The default size is 84x84 (``gym.make(env_id, width=32, height=32)`` to change i
 
 ``info["goal_distance"]`` (after ``reset()`` and each ``step()``) is the Euclidean distance between the gripper
 and the goal, computed from the simulator state: FetchReach: ``robot0:grip`` site position vs ``env.goal``
-(= ``||achieved_goal - desired_goal||``); Meta-World: ``tcp_center`` (between the fingers) vs ``_target_pos``.
-``info["min_goal_distance"]`` is the minimum of ``goal_distance`` since the last reset (the paper's metric is
-its value at the end of the episode).
+(= ``||achieved_goal - desired_goal||``); Meta-World: ``tcp_center`` (between the fingers) vs the ``goal`` site
+(the sampled target). ``info["min_goal_distance"]`` is the minimum of ``goal_distance`` since the last reset (the
+paper's metric is its value at the end of the episode).
 
 The returned env is a :class:`PixelGoalEnv` (a plain ``gym.Env`` holding the wrapper stack in ``.env``, with the
 simulator env in ``.base_env``), not a wrapper, so that it is not detected as a goal-conditioned env.
@@ -72,10 +72,10 @@ def fetch_gripper_position(env: gym.Env) -> np.ndarray:
 def metaworld_goal(env: gym.Env) -> np.ndarray:
     """
     :param env: (wrapped) Meta-World env
-    :return: The target position (3,)
+    :return: The target position (3,): the ``goal`` site, which Meta-World moves to the sampled target at reset
     """
     base: Any = env.unwrapped
-    return np.asarray(base._target_pos, dtype=np.float64).copy()
+    return np.asarray(base.data.site("goal").xpos, dtype=np.float64).copy()  # MuJoCo's named access
 
 
 def metaworld_hand_position(env: gym.Env) -> np.ndarray:
@@ -337,7 +337,7 @@ def make_metaworld_pixels_env(
     """
     Pixel Meta-World task (entry point of ``MetaWorldReachPixels-v3`` and ``MetaWorldReachPixelsImage-v3``),
     created with ``gym.make("Meta-World/MT1", env_name=env_name, ...)``: a new goal is sampled at each reset
-    among the MT1 tasks (500 steps per episode). The goal distance is the hand (tcp) to ``_target_pos`` distance.
+    among the MT1 tasks (500 steps per episode). The goal distance is the hand (tcp) to goal-site distance.
 
     :param env_name: Meta-World v3 task name
     :param width: Image width
