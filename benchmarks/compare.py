@@ -58,12 +58,12 @@ from benchmarks.protocol import (
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "compare"
 CONFIGS = ROOT / "zoo_configs"
-README_START, README_END = "<!-- compare:start -->", "<!-- compare:end -->"  # the default block's markers
-
-
 def block_markers(block: str) -> tuple[str, str]:
     """The markers of a docs page's block ``block``: ``<!-- block:start -->`` and ``<!-- block:end -->``."""
     return f"<!-- {block}:start -->", f"<!-- {block}:end -->"
+
+
+README_START, README_END = block_markers("compare")  # the default block's markers
 DOCS_PAGE = ROOT / "docs" / "guide" / "benchmarks.md"
 
 
