@@ -58,6 +58,8 @@ from benchmarks.protocol import (
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "compare"
 CONFIGS = ROOT / "zoo_configs"
+
+
 def block_markers(block: str) -> tuple[str, str]:
     """The markers of a docs page's block ``block``: ``<!-- block:start -->`` and ``<!-- block:end -->``."""
     return f"<!-- {block}:start -->", f"<!-- {block}:end -->"
