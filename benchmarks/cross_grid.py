@@ -1,0 +1,213 @@
+"""
+Rows drawn from several grids' stored runs, side by side: IQM with bootstrap CIs, and P(first row > each row).
+
+``benchmarks.compare`` compares the algorithms of one grid, which share one set of ``--params``. A variant with
+other settings (EPR with ``history_length:8``, SAC on ``HistoryWrapper(horizon=8)``) is a grid of its own, in its
+own folder. This script reads the run files of such grids (nothing is trained) and puts them in one table, with the
+same statistics as ``compare``: per env, the IQM over seeds of each run's score (the mean of its last
+``--final-evals`` evaluations) and its 95% stratified bootstrap CI; rliable's probability that the first row beats
+each other row, on the envs they share; the ratio of the IQMs; env steps per second of wall time.
+
+Example (the window study of ``docs/guide/pomdp_mujoco.md``)::
+
+    python -m benchmarks.cross_grid \\
+        --row "EPR, L = 8" "benchmarks/results/compare_epr_L8/runs/epr__HalfCheetahNoVel-v5__*.json" \\
+        --row "EPR, L = 4" "benchmarks/results/compare_novel/runs/epr__HalfCheetahNoVel-v5__*.json" \\
+        --out benchmarks/results/cross_grid_window
+"""
+
+import argparse
+import glob
+import json
+import pathlib
+import sys
+from typing import Any
+
+import numpy as np
+
+from benchmarks.compare import load_run, update_readme
+from benchmarks.protocol import FINAL_EVALS, RunResult, final_score, improvement_probability, interval_estimates, iqm
+
+# The settings two runs must share to be compared (their other settings are what a row varies)
+SHARED_SETTINGS = ("steps", "eval_freq", "eval_episodes")
+
+
+def load_row(label: str, pattern: str) -> list[RunResult]:
+    """
+    The runs of one row: the run files (``<grid>/runs/*.json``) that ``pattern`` matches.
+
+    :param label: the row's name in the table
+    :param pattern: a glob of run files
+    """
+    paths = sorted(glob.glob(pattern))
+    if not paths:
+        raise ValueError(f"row {label!r}: no run file matches {pattern!r} (expected <grid>/runs/<key>.json files)")
+    runs = [load_run(pathlib.Path(path)) for path in paths]
+    seen: set[tuple[str, int]] = set()
+    for run in runs:
+        if (run.env, run.seed) in seen:
+            raise ValueError(f"row {label!r}: two runs of {run.env} with seed {run.seed} match {pattern!r}")
+        seen.add((run.env, run.seed))
+    return runs
+
+
+def check_shared_settings(rows: dict[str, list[RunResult]]) -> dict[str, Any]:
+    """
+    The settings of :data:`SHARED_SETTINGS` that every run of every row has in common.
+
+    :raises ValueError: naming the row, the setting and both values, when two runs differ
+    """
+    reference: dict[str, Any] = {}
+    first_label: dict[str, str] = {}
+    for label, runs in rows.items():
+        for run in runs:
+            for name in SHARED_SETTINGS:
+                value = run.config.get(name)
+                if name not in reference:
+                    reference[name], first_label[name] = value, label
+                elif value != reference[name]:
+                    raise ValueError(
+                        f"row {label!r} has a run ({run.env}, seed {run.seed}) with {name}={value}, but row"
+                        f" {first_label[name]!r} has {name}={reference[name]}: rows must share {SHARED_SETTINGS}"
+                    )
+    return reference
+
+
+def row_scores(runs: list[RunResult], final_evals: int) -> dict[str, np.ndarray]:
+    """Env id -> the scores of the row's runs on it (one per seed, in seed order)."""
+    scores: dict[str, list[tuple[int, float]]] = {}
+    for run in runs:
+        scores.setdefault(run.env, []).append((run.seed, final_score(run.mean_returns, final_evals)))
+    return {env_id: np.array([score for _, score in sorted(pairs)]) for env_id, pairs in scores.items()}
+
+
+def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, reps: int = 2000) -> dict[str, Any]:
+    """
+    The table's numbers.
+
+    :param rows: label -> runs; the first row is the one compared against the others
+    :param final_evals: evaluations averaged into a run's score
+    :param reps: bootstrap replications
+    :return: ``envs``, ``per_env`` (env -> label -> iqm, ci, seeds), ``probability_of_improvement`` and
+        ``iqm_ratio`` (label -> values for the first row against that row), ``steps_per_second``, ``scores``
+    """
+    settings = check_shared_settings(rows)
+    scores = {label: row_scores(runs, final_evals) for label, runs in rows.items()}
+    envs = sorted({env_id for cells in scores.values() for env_id in cells})
+
+    def iqm_of_runs(x: np.ndarray) -> np.ndarray:
+        return np.array([iqm(x)])
+
+    per_env: dict[str, dict[str, Any]] = {}
+    for env_id in envs:
+        cells = {label: s[env_id][:, None] for label, s in scores.items() if env_id in s}
+        point, interval = interval_estimates(cells, iqm_of_runs, reps)
+        per_env[env_id] = {
+            label: {
+                "iqm": float(point[label][0]),
+                "ci": [float(v) for v in interval[label][:, 0]],
+                "seeds": sorted(run.seed for run in rows[label] if run.env == env_id),
+            }
+            for label in cells
+        }
+
+    first = next(iter(rows))
+    pairs, ratios = {}, {}
+    for label, cells in scores.items():
+        shared = [e for e in envs if e in cells and e in scores[first]]
+        if label == first or not shared:
+            continue
+        pairs[label] = (np.stack([scores[first][e] for e in shared], 1), np.stack([cells[e] for e in shared], 1))
+        ratios[label] = {e: per_env[e][first]["iqm"] / per_env[e][label]["iqm"] for e in shared}
+    probability: dict[str, Any] = {}
+    if pairs:
+        point, interval = interval_estimates(pairs, improvement_probability, reps)
+        probability = {
+            label: {"value": float(point[label]), "ci": [float(v) for v in interval[label][:, 0]]} for label in pairs
+        }
+
+    steps_per_second = {}
+    for label, runs in rows.items():
+        timed = [r for r in runs if np.isfinite(r.wall_s) and r.wall_s > 0 and r.config.get("steps")]
+        if timed:
+            steps_per_second[label] = float(sum(int(r.config["steps"]) for r in timed) / sum(r.wall_s for r in timed))
+    return {
+        "first": first,
+        "settings": settings,
+        "envs": envs,
+        "per_env": per_env,
+        "probability_of_improvement": probability,
+        "iqm_ratio": ratios,
+        "steps_per_second": steps_per_second,
+        "scores": {label: {e: s.tolist() for e, s in cells.items()} for label, cells in scores.items()},
+    }
+
+
+def markdown(summary: dict[str, Any], header: str) -> str:
+    """The table in Markdown: a row per label, a column per env, then P(first > row), the IQM ratio and the cost."""
+    first, envs = summary["first"], summary["envs"]
+    lines = [
+        header,
+        "",
+        "| row | " + " | ".join(envs) + f" | seeds | P({first} > row) | {first} ÷ row (IQM) | env steps/s |",
+        "|---" * (len(envs) + 5) + "|",
+    ]
+    for label in summary["scores"]:
+        cells, seeds = [], set()
+        for env_id in envs:
+            cell = summary["per_env"][env_id].get(label)
+            cells.append("—" if cell is None else f"{cell['iqm']:.1f} [{cell['ci'][0]:.1f}, {cell['ci'][1]:.1f}]")
+            seeds.update(() if cell is None else cell["seeds"])
+        poi = summary["probability_of_improvement"].get(label)
+        poi_text = "—" if poi is None else f"{poi['value']:.2f} [{poi['ci'][0]:.2f}, {poi['ci'][1]:.2f}]"
+        ratio = summary["iqm_ratio"].get(label)
+        ratio_text = "—" if ratio is None else "; ".join(f"{value:.2f}x" for value in ratio.values())
+        speed = summary["steps_per_second"].get(label)
+        lines.append(
+            f"| {label} | " + " | ".join(cells) + f" | {', '.join(map(str, sorted(seeds)))} | {poi_text} | {ratio_text}"
+            f" | {'—' if speed is None else f'{speed:.1f}'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--row", nargs=2, action="append", required=True, metavar=("LABEL", "GLOB"),
+                        help="a row: its label and a glob of run files; the first row is compared to the others")
+    parser.add_argument("--final-evals", type=int, default=FINAL_EVALS, help="a run's score averages its last evaluations")
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
+    parser.add_argument("--out", type=pathlib.Path, required=True, help="folder for cross_grid.json and cross_grid.md")
+    parser.add_argument("--docs-page", type=pathlib.Path, default=None, help="copy the table into this page")
+    parser.add_argument("--docs-block", default="cross_grid", help="the block of --docs-page: <!-- NAME:start --> ... end")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    labels = [label for label, _ in args.row]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"row labels must differ, got {labels}")
+    rows = {label: load_row(label, pattern) for label, pattern in args.row}
+    summary = summarize(rows, args.final_evals, args.reps)
+    command = " ".join(f'"{a}"' if " " in a or "*" in a else a for a in (argv if argv is not None else sys.argv[1:]))
+    settings = summary["settings"]
+    header = (
+        f"IQM over seeds [95% stratified bootstrap CI] of the mean deterministic return of the last {args.final_evals}"
+        f" evaluations ({settings['eval_episodes']} episodes every {settings['eval_freq']} steps), after"
+        f" {settings['steps']} env steps; the rows' stored runs, from their grids. Command: `python -m"
+        f" benchmarks.cross_grid {command}`."
+    )
+    table = markdown(summary, header)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "cross_grid.md").write_text(table)
+    report = {"rows": dict(args.row), "final_evals": args.final_evals, "reps": args.reps, "summary": summary}
+    (args.out / "cross_grid.json").write_text(json.dumps(report, indent=1))
+    if args.docs_page is not None:
+        update_readme(args.docs_page, table, args.docs_block)
+    print(table)
+    print(f"wrote {args.out / 'cross_grid.json'}, {args.out / 'cross_grid.md'}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

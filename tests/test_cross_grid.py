@@ -1,0 +1,72 @@
+"""benchmarks.cross_grid: rows from several grids' run files in one table, and its refusals."""
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from benchmarks import cross_grid
+from benchmarks.protocol import RunResult
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+STORED = ROOT / "benchmarks" / "results" / "compare_novel"
+
+
+def write_run(folder: pathlib.Path, algo: str, seed: int, curve: list[float], steps: int = 200, env: str = "A-v0") -> None:
+    config = {"algo": algo, "env": env, "seed": seed, "steps": steps, "eval_freq": 100, "eval_episodes": 2}
+    run = RunResult(algo, env, seed, timesteps=[100 * (i + 1) for i in range(len(curve))], mean_returns=curve,
+                    wall_s=10.0, config=config)
+    (folder / "runs").mkdir(parents=True, exist_ok=True)
+    (folder / "runs" / f"{algo}__{env}__{seed}.json").write_text(json.dumps(run.to_json()))
+
+
+def test_rows_from_two_grids(tmp_path):
+    for seed in range(4):
+        write_run(tmp_path / "grid_a", "epr", seed, [0.0, 10.0 + seed])  # scores 10..13
+        write_run(tmp_path / "grid_b", "sac", seed, [0.0, seed - 10.0])  # scores -10..-7
+    report = cross_grid.main([
+        "--row", "EPR long", str(tmp_path / "grid_a" / "runs" / "*.json"),
+        "--row", "SAC", str(tmp_path / "grid_b" / "runs" / "*.json"),
+        "--final-evals", "1", "--reps", "200", "--out", str(tmp_path / "out"),
+    ])
+    summary = report["summary"]
+    assert summary["per_env"]["A-v0"]["EPR long"]["iqm"] == pytest.approx(11.5)  # the middle two of 10..13
+    assert summary["per_env"]["A-v0"]["SAC"]["seeds"] == [0, 1, 2, 3]
+    assert summary["probability_of_improvement"]["SAC"]["value"] == pytest.approx(1.0)  # every seed above
+    assert summary["iqm_ratio"]["SAC"]["A-v0"] == pytest.approx(11.5 / -8.5)
+    assert summary["steps_per_second"]["SAC"] == pytest.approx(20.0)  # 200 steps in 10 s per run
+    table = (tmp_path / "out" / "cross_grid.md").read_text()
+    assert "| EPR long | 11.5 [" in table and "P(EPR long > row)" in table
+    assert json.loads((tmp_path / "out" / "cross_grid.json").read_text())["summary"]["first"] == "EPR long"
+
+
+def test_stored_grid_row_matches_compare_summary(tmp_path):
+    """Read from a real stored grid, a row's IQM is the one benchmarks.compare wrote for that grid."""
+    stored = json.loads((STORED / "compare.json").read_text())["summary"]["per_env"]["HalfCheetahNoVel-v5"]
+    runs = cross_grid.load_row("EPR", str(STORED / "runs" / "epr__HalfCheetahNoVel-v5__*.json"))
+    summary = cross_grid.summarize({"EPR": runs}, reps=100)
+    assert summary["per_env"]["HalfCheetahNoVel-v5"]["EPR"]["iqm"] == pytest.approx(stored["EPR"]["iqm"])
+    assert np.isfinite(summary["steps_per_second"]["EPR"])
+
+
+def test_refusals(tmp_path):
+    with pytest.raises(ValueError, match="no run file matches"):
+        cross_grid.load_row("empty", str(tmp_path / "nothing" / "*.json"))
+    write_run(tmp_path / "a", "epr", 0, [1.0, 2.0], steps=200)
+    write_run(tmp_path / "b", "epr", 0, [1.0, 2.0], steps=400)
+    rows = {
+        "short": cross_grid.load_row("short", str(tmp_path / "a" / "runs" / "*.json")),
+        "long": cross_grid.load_row("long", str(tmp_path / "b" / "runs" / "*.json")),
+    }
+    with pytest.raises(ValueError, match=r"steps=400.*steps=200"):
+        cross_grid.summarize(rows)
+    with pytest.raises(ValueError, match="labels must differ"):
+        cross_grid.main(["--row", "x", str(tmp_path / "a" / "runs" / "*.json"), "--row", "x",
+                         str(tmp_path / "a" / "runs" / "*.json"), "--out", str(tmp_path / "out")])
+    # the same (env, seed) twice in one row
+    write_run(tmp_path / "c", "epr", 0, [1.0, 2.0])
+    write_run(tmp_path / "c", "sac", 0, [1.0, 2.0])
+    with pytest.raises(ValueError, match="two runs of A-v0 with seed 0"):
+        cross_grid.load_row("mixed", str(tmp_path / "c" / "runs" / "*.json"))
+    assert not (tmp_path / "out").exists()  # nothing written for a refused command
