@@ -37,6 +37,7 @@ import json
 import os
 import pathlib
 import platform
+import shlex
 import shutil
 import sys
 import time
@@ -561,7 +562,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     summary = summarize(results, args.algos, args.envs, args.seeds, args.final_evals, args.reps)
     timings["summary_s"] = time.perf_counter() - summary_start
     labels = [ALGOS[a].label for a in args.algos]
-    command = " ".join(argv if argv is not None else sys.argv[1:])
+    command = shlex.join(argv if argv is not None else sys.argv[1:])  # quoted: it pastes back into a shell
     header = (
         f"IQM over {len(args.seeds)} seeds [95% stratified bootstrap CI] of the mean deterministic return of the last "
         f"{args.final_evals} evaluations ({args.eval_episodes} episodes every {args.eval_freq} steps), after "

@@ -20,6 +20,7 @@ import argparse
 import glob
 import json
 import pathlib
+import shlex
 import sys
 from typing import Any
 
@@ -189,7 +190,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         raise ValueError(f"row labels must differ, got {labels}")
     rows = {label: load_row(label, pattern) for label, pattern in args.row}
     summary = summarize(rows, args.final_evals, args.reps)
-    command = " ".join(f'"{a}"' if " " in a or "*" in a else a for a in (argv if argv is not None else sys.argv[1:]))
+    command = shlex.join(argv if argv is not None else sys.argv[1:])  # quoted: it pastes back into a shell
     settings = summary["settings"]
     header = (
         f"IQM over seeds [95% stratified bootstrap CI] of the mean deterministic return of the last {args.final_evals}"

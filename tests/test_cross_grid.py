@@ -2,6 +2,7 @@
 
 import json
 import pathlib
+import shlex
 
 import numpy as np
 import pytest
@@ -38,6 +39,9 @@ def test_rows_from_two_grids(tmp_path):
     assert summary["steps_per_second"]["SAC"] == pytest.approx(20.0)  # 200 steps in 10 s per run
     table = (tmp_path / "out" / "cross_grid.md").read_text()
     assert "| EPR long | 11.5 [" in table and "P(EPR long > row)" in table
+    # the header's command, pasted into a shell, gives back the same arguments (labels with spaces, globs)
+    pasted = table.split("python -m benchmarks.cross_grid ", 1)[1].split("`", 1)[0]
+    assert shlex.split(pasted)[:2] == ["--row", "EPR long"] and shlex.split(pasted)[2].endswith("*.json")
     assert json.loads((tmp_path / "out" / "cross_grid.json").read_text())["summary"]["first"] == "EPR long"
 
 
