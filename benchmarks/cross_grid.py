@@ -89,8 +89,9 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
     :param rows: label -> runs; the first row is the one compared against the others
     :param final_evals: evaluations averaged into a run's score
     :param reps: bootstrap replications
-    :return: ``envs``, ``per_env`` (env -> label -> iqm, ci, seeds), ``probability_of_improvement`` and
-        ``iqm_ratio`` (label -> values for the first row against that row), ``steps_per_second``, ``scores``
+    :return: ``envs``, ``per_env`` (env -> label -> iqm, ci, seeds), ``probability_of_improvement`` (label -> P(first
+        row > that row)), ``iqm_ratio`` (label -> env -> the first row's IQM over that row's, None unless both are
+        positive), ``steps_per_second``, ``scores``
     """
     settings = check_shared_settings(rows)
     scores = {label: row_scores(runs, final_evals) for label, runs in rows.items()}
@@ -119,7 +120,13 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
         if label == first or not shared:
             continue
         pairs[label] = (np.stack([scores[first][e] for e in shared], 1), np.stack([cells[e] for e in shared], 1))
-        ratios[label] = {e: per_env[e][first]["iqm"] / per_env[e][label]["iqm"] for e in shared}
+        # a ratio of returns means something only where both are positive (None otherwise)
+        ratios[label] = {
+            e: per_env[e][first]["iqm"] / per_env[e][label]["iqm"]
+            if per_env[e][first]["iqm"] > 0 and per_env[e][label]["iqm"] > 0
+            else None
+            for e in shared
+        }
     probability: dict[str, Any] = {}
     if pairs:
         point, interval = interval_estimates(pairs, improvement_probability, reps)
@@ -162,7 +169,7 @@ def markdown(summary: dict[str, Any], header: str) -> str:
         poi = summary["probability_of_improvement"].get(label)
         poi_text = "—" if poi is None else f"{poi['value']:.2f} [{poi['ci'][0]:.2f}, {poi['ci'][1]:.2f}]"
         ratio = summary["iqm_ratio"].get(label)
-        ratio_text = "—" if ratio is None else "; ".join(f"{value:.2f}x" for value in ratio.values())
+        ratio_text = "—" if ratio is None else "; ".join("n/a (IQM ≤ 0)" if v is None else f"{v:.2f}x" for v in ratio.values())
         speed = summary["steps_per_second"].get(label)
         lines.append(
             f"| {label} | " + " | ".join(cells) + f" | {', '.join(map(str, sorted(seeds)))} | {poi_text} | {ratio_text}"

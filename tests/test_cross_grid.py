@@ -26,19 +26,23 @@ def test_rows_from_two_grids(tmp_path):
     for seed in range(4):
         write_run(tmp_path / "grid_a", "epr", seed, [0.0, 10.0 + seed])  # scores 10..13
         write_run(tmp_path / "grid_b", "sac", seed, [0.0, seed - 10.0])  # scores -10..-7
+        write_run(tmp_path / "grid_c", "epr", seed, [0.0, (10.0 + seed) / 2])  # scores 5..6.5
     report = cross_grid.main([
         "--row", "EPR long", str(tmp_path / "grid_a" / "runs" / "*.json"),
         "--row", "SAC", str(tmp_path / "grid_b" / "runs" / "*.json"),
+        "--row", "EPR half", str(tmp_path / "grid_c" / "runs" / "*.json"),
         "--final-evals", "1", "--reps", "200", "--out", str(tmp_path / "out"),
     ])
     summary = report["summary"]
     assert summary["per_env"]["A-v0"]["EPR long"]["iqm"] == pytest.approx(11.5)  # the middle two of 10..13
     assert summary["per_env"]["A-v0"]["SAC"]["seeds"] == [0, 1, 2, 3]
     assert summary["probability_of_improvement"]["SAC"]["value"] == pytest.approx(1.0)  # every seed above
-    assert summary["iqm_ratio"]["SAC"]["A-v0"] == pytest.approx(11.5 / -8.5)
+    assert summary["iqm_ratio"]["EPR half"]["A-v0"] == pytest.approx(2.0)
+    assert summary["iqm_ratio"]["SAC"]["A-v0"] is None  # no ratio against a negative return
     assert summary["steps_per_second"]["SAC"] == pytest.approx(20.0)  # 200 steps in 10 s per run
     table = (tmp_path / "out" / "cross_grid.md").read_text()
-    assert "| EPR long | 11.5 [" in table and "P(EPR long > row)" in table
+    assert "| EPR long | 11.5 [" in table and "P(EPR long > row)" in table and "| 2.00x |" in table
+    assert "n/a (IQM ≤ 0)" in table
     # the header's command, pasted into a shell, gives back the same arguments (labels with spaces, globs)
     pasted = table.split("python -m benchmarks.cross_grid ", 1)[1].split("`", 1)[0]
     assert shlex.split(pasted)[:2] == ["--row", "EPR long"] and shlex.split(pasted)[2].endswith("*.json")
