@@ -48,10 +48,12 @@ import numpy as np
 
 from benchmarks.protocol import (
     RunResult,
+    env_steps_per_second,
     final_score,
     improvement_probability,
     interval_estimates,
     iqm,
+    iqm_intervals,
     is_run_record,
     plot_curves,
 )
@@ -353,18 +355,13 @@ def summarize(
             if all(r is not None for r in cell):
                 scores.setdefault(algo, {})[env_id] = np.array([final_score(r.mean_returns, final_evals) for r in cell])  # type: ignore[union-attr]
 
-    def iqm_of_runs(x: np.ndarray) -> np.ndarray:
-        return np.array([iqm(x)])
-
     per_env: dict[str, dict[str, Any]] = {}
     for env_id in envs:
-        cells = {ALGOS[a].label: s[env_id][:, None] for a, s in scores.items() if env_id in s}
+        cells = {ALGOS[a].label: s[env_id] for a, s in scores.items() if env_id in s}
         if not cells:
             continue
-        point, interval = interval_estimates(cells, iqm_of_runs, reps)
         per_env[env_id] = {
-            label: {"iqm": float(point[label][0]), "ci": [float(v) for v in interval[label][:, 0]], "n": len(cells[label])}
-            for label in cells
+            label: {**interval, "n": len(cells[label])} for label, interval in iqm_intervals(cells, reps).items()
         }
 
     # Aggregate over envs on scores normalised to [0, 1] by the min and max score of all runs on that env
@@ -399,12 +396,9 @@ def summarize(
     # Cost: env steps per second of wall time (evaluations included) over all of an algorithm's runs
     steps_per_second = {}
     for algo in algos:
-        timed = [
-            r for r in results.values() if r.algo == algo and np.isfinite(r.wall_s) and r.wall_s > 0 and r.config.get("steps")
-        ]
-        if timed:
-            total_steps = sum(int(r.config["steps"]) for r in timed)
-            steps_per_second[ALGOS[algo].label] = float(total_steps / sum(r.wall_s for r in timed))
+        speed = env_steps_per_second(r for r in results.values() if r.algo == algo)
+        if speed is not None:
+            steps_per_second[ALGOS[algo].label] = speed
 
     return {
         "steps_per_second": steps_per_second,

@@ -27,7 +27,15 @@ from typing import Any
 import numpy as np
 
 from benchmarks.compare import load_run, update_readme
-from benchmarks.protocol import FINAL_EVALS, RunResult, final_score, improvement_probability, interval_estimates, iqm
+from benchmarks.protocol import (
+    FINAL_EVALS,
+    RunResult,
+    env_steps_per_second,
+    final_score,
+    improvement_probability,
+    interval_estimates,
+    iqm_intervals,
+)
 
 # The settings two runs must share to be compared (their other settings are what a row varies)
 SHARED_SETTINGS = ("steps", "eval_freq", "eval_episodes")
@@ -97,20 +105,12 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
     scores = {label: row_scores(runs, final_evals) for label, runs in rows.items()}
     envs = sorted({env_id for cells in scores.values() for env_id in cells})
 
-    def iqm_of_runs(x: np.ndarray) -> np.ndarray:
-        return np.array([iqm(x)])
-
     per_env: dict[str, dict[str, Any]] = {}
     for env_id in envs:
-        cells = {label: s[env_id][:, None] for label, s in scores.items() if env_id in s}
-        point, interval = interval_estimates(cells, iqm_of_runs, reps)
+        cells = {label: s[env_id] for label, s in scores.items() if env_id in s}
         per_env[env_id] = {
-            label: {
-                "iqm": float(point[label][0]),
-                "ci": [float(v) for v in interval[label][:, 0]],
-                "seeds": sorted(run.seed for run in rows[label] if run.env == env_id),
-            }
-            for label in cells
+            label: {**interval, "seeds": sorted(run.seed for run in rows[label] if run.env == env_id)}
+            for label, interval in iqm_intervals(cells, reps).items()
         }
 
     first = next(iter(rows))
@@ -134,11 +134,8 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
             label: {"value": float(point[label]), "ci": [float(v) for v in interval[label][:, 0]]} for label in pairs
         }
 
-    steps_per_second = {}
-    for label, runs in rows.items():
-        timed = [r for r in runs if np.isfinite(r.wall_s) and r.wall_s > 0 and r.config.get("steps")]
-        if timed:
-            steps_per_second[label] = float(sum(int(r.config["steps"]) for r in timed) / sum(r.wall_s for r in timed))
+    speeds = {label: env_steps_per_second(runs) for label, runs in rows.items()}
+    steps_per_second = {label: speed for label, speed in speeds.items() if speed is not None}
     return {
         "first": first,
         "settings": settings,

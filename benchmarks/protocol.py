@@ -351,6 +351,35 @@ def interval_estimates(score_dict: dict[str, Any], func: Any, reps: int) -> tupl
         np.random.set_state(state)
 
 
+def iqm_intervals(cells: dict[str, np.ndarray], reps: int) -> dict[str, dict[str, Any]]:
+    """
+    The IQM of each label's scores on one env and its 95% stratified bootstrap CI (:func:`interval_estimates`).
+
+    :param cells: label -> that label's scores on the env, one per seed
+    :param reps: bootstrap replications
+    :return: label -> ``{"iqm": float, "ci": [low, high]}``
+    """
+
+    def iqm_of_runs(x: np.ndarray) -> np.ndarray:
+        return np.array([iqm(x)])
+
+    point, interval = interval_estimates({label: scores[:, None] for label, scores in cells.items()}, iqm_of_runs, reps)
+    return {label: {"iqm": float(point[label][0]), "ci": [float(v) for v in interval[label][:, 0]]} for label in cells}
+
+
+def env_steps_per_second(runs: Iterable[RunResult]) -> float | None:
+    """
+    The cost of a set of runs: their env steps (``config["steps"]``) over their wall time, evaluations included.
+
+    :param runs: runs; those without a finite positive wall time or a step count are left out
+    :return: steps per second, None when no run is timed
+    """
+    timed = [r for r in runs if np.isfinite(r.wall_s) and r.wall_s > 0 and r.config.get("steps")]
+    if not timed:
+        return None
+    return float(sum(int(r.config["steps"]) for r in timed) / sum(r.wall_s for r in timed))
+
+
 def plot_curves(
     panels: dict[str, dict[str, list[RunResult]]],
     path: pathlib.Path,
