@@ -530,6 +530,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+def source_commit() -> str:
+    """The commit of the checkout that runs the grid (``+dirty`` when it has uncommitted changes), for each run file."""
+    import subprocess
+
+    def git(*arguments: str) -> str:
+        return subprocess.run(["git", *arguments], cwd=ROOT, capture_output=True, text=True, check=False).stdout.strip()
+
+    commit = git("rev-parse", "HEAD") or "unknown"
+    return commit + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     start = time.perf_counter()
@@ -545,6 +556,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         threads=args.threads,
         device=args.device,
         log_root=str(log_root.resolve()),
+        commit=source_commit(),
     )
     specs = [dict(algo=a, env=e, seed=s, **base) for a, e, s in grid(args.algos, args.envs, args.seeds)]
     timings: dict[str, float] = {}

@@ -13,3 +13,5 @@ HalfCheetah-v5: *mujoco
 HalfCheetahNoVel-v5: *mujoco
 Walker2d-v5: *mujoco
 Walker2dNoVel-v5: *mujoco
+HopperNoVel-v5: *mujoco
+AntNoVel-v5: *mujoco

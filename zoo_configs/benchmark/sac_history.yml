@@ -17,3 +17,5 @@ default: &mujoco
         horizon: 4
 HalfCheetahNoVel-v5: *mujoco
 Walker2dNoVel-v5: *mujoco
+HopperNoVel-v5: *mujoco
+AntNoVel-v5: *mujoco

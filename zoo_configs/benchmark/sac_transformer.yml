@@ -24,3 +24,5 @@ default: &mujoco
   policy_kwargs: "dict(features_extractor_class=importlib.import_module('sb3_epr.common.history_encoders').HistoryWrapperExtractor, features_extractor_kwargs=dict(history_length=4, encoder='transformer'))"
 HalfCheetahNoVel-v5: *mujoco
 Walker2dNoVel-v5: *mujoco
+HopperNoVel-v5: *mujoco
+AntNoVel-v5: *mujoco
