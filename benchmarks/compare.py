@@ -152,7 +152,17 @@ def zoo_arguments(spec: dict[str, Any], log_folder: str) -> list[str]:
         "--verbose",
         "0",
     ]
-    return arguments + (["-params", *spec["params"]] if spec.get("params") else [])
+    params = list(spec.get("params") or [])
+    if spec.get("diagnostics") and algo.zoo_algo == "epr":  # DiagnosticsCallback -> <log_folder>/diagnostics.jsonl
+        options = dict(env_id=spec["env"], eval_freq=spec["eval_freq"], n_eval_episodes=5, log_path=log_folder)
+        params.append(f"callback:[{{'sb3_epr.epr.diagnostics.DiagnosticsCallback': {options!r}}}]")
+    return arguments + (["-params", *params] if params else [])
+
+
+def read_diagnostics(log_folder: str) -> list[dict[str, float]]:
+    """The records of a run's DiagnosticsCallback (``--diagnostics``), one per evaluation; [] without it."""
+    path = pathlib.Path(log_folder) / "diagnostics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
 def read_evaluations(log_folder: str, spec: dict[str, Any]) -> dict[str, Any]:
@@ -181,7 +191,10 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     start = time.perf_counter()
     zoo.main(zoo_arguments(spec, log_folder))
     wall = time.perf_counter() - start
-    return {**spec, **read_evaluations(log_folder, spec), "wall_s": wall, "host": platform.node()}
+    record = {**spec, **read_evaluations(log_folder, spec), "wall_s": wall, "host": platform.node()}
+    if spec.get("diagnostics"):
+        record["diagnostics"] = read_diagnostics(log_folder)
+    return record
 
 
 def portable_path(path: str | None) -> str | None:
@@ -524,6 +537,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--docs-page", "--readme", dest="docs_page", type=pathlib.Path, nargs="?", const=DOCS_PAGE,
                         default=None, help=f"copy the table into this page between the block's markers ({DOCS_PAGE})")
     parser.add_argument("--docs-block", default="compare", help="the block of --docs-page: <!-- NAME:start --> ... end")
+    parser.add_argument("--diagnostics", action="store_true",
+                        help="EPR runs: Q bias and batch diagnostics at every evaluation (benchmarks.diagnose plots them)")
     parser.add_argument("--verbose", action="store_true", help="show the runs' output")
     parser.add_argument("--stored-only", action="store_true",
                         help="run nothing: summarise the stored runs (a grid that spans sessions, so far)")
@@ -557,6 +572,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         device=args.device,
         log_root=str(log_root.resolve()),
         commit=source_commit(),
+        diagnostics=args.diagnostics,
     )
     specs = [dict(algo=a, env=e, seed=s, **base) for a, e, s in grid(args.algos, args.envs, args.seeds)]
     timings: dict[str, float] = {}

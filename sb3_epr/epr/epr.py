@@ -59,8 +59,10 @@ from sb3_epr.epr.policies import (
     MlpPolicy,
     MultiInputPolicy,
     RandomFeatureCritic,
+    energy_terms,
     representation_loss,
 )
+from sb3_epr.epr import diagnostics
 from sb3_epr.epr.offline import check_buffer_fits, load_offline_buffer
 
 SelfEPR = TypeVar("SelfEPR", bound="EPR")
@@ -318,6 +320,9 @@ class EPR(OffPolicyAlgorithm):
         graphs on a GPU): the whole gradient step (:meth:`gradient_step`) is compiled into one graph, with the same
         numbers as eager within float round-off. Compiling costs time once per process (see the docs for when it
         pays); it is saved with the model, and where the compiler does not work the step runs eagerly, with a warning
+    :param diagnostics_interval: with ``verbose >= 1``, log :meth:`diagnose` (contrastive accuracy, eq. 18's terms,
+        phi's effective rank, the gradient norms into f, the twin heads' gap) as ``train/`` keys every this many
+        gradient steps, on the last batch (0: never). It is read-only and leaves training unchanged
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -330,6 +335,7 @@ class EPR(OffPolicyAlgorithm):
     actor: Actor
     critic: RandomFeatureCritic
     critic_target: RandomFeatureCritic
+    diagnostics_interval: int = 500  # also the value of models saved before the argument existed
 
     def __init__(
         self,
@@ -379,6 +385,7 @@ class EPR(OffPolicyAlgorithm):
         bonus_rebuild_samples: int = BONUS_DEFAULTS.rebuild_samples,
         bonus_schedule: str = "constant",
         compile_update: bool | dict[str, Any] = False,
+        diagnostics_interval: int = 500,
     ):
         # Checks every bonus argument before anything is built
         BonusSettings(
@@ -465,6 +472,10 @@ class EPR(OffPolicyAlgorithm):
             raise ValueError("compile_update does not support use_sde=True (gSDE); use the eager step")
         self.compile_update = compile_update
         self._compiled_update: CompiledUpdate | None = None  # built at the first train() call
+        is_int = isinstance(diagnostics_interval, int | np.integer) and not isinstance(diagnostics_interval, bool)
+        if not is_int or diagnostics_interval < 0:
+            raise ValueError(f"diagnostics_interval must be an integer >= 0 (0: no diagnostics), got {diagnostics_interval!r}")
+        self.diagnostics_interval = int(diagnostics_interval)
 
         if _init_setup_model:
             self._setup_model()
@@ -679,6 +690,68 @@ class EPR(OffPolicyAlgorithm):
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         logs.record(self.logger)
+        interval = self.diagnostics_interval
+        if self.verbose >= 1 and interval > 0 and self._n_updates // interval > (self._n_updates - gradient_steps) // interval:
+            for name, value in self.diagnose(data).items():
+                self.logger.record(f"train/{name}", value)
+
+    def diagnose(self, data: HistoryReplayBufferSamples | None = None) -> dict[str, float]:
+        """
+        Read-only diagnostics of the representation and the critic on a batch (no parameter moves; the random
+        generators are restored, see :mod:`sb3_epr.epr.diagnostics`):
+
+        - ``contrastive_accuracy``: the share of rows whose own o_{t+1} has the highest energy f~^T g among eq. 18's
+          negatives (chance is 1/m);
+        - ``energy_positive`` and ``energy_log_partition_sq``: eq. 18's two terms apart, the mean positive energy
+          f~^T g(o_{t+1}) + lambda and the mean squared log partition (before its weight alpha);
+        - ``phi_effective_rank``: :func:`~sb3_epr.epr.diagnostics.effective_rank` of the batch's phi(x_t, a_t)
+          (its positive mean direction dominates it), ``phi_effective_rank_centered`` the same of phi minus its batch
+          mean, and ``f_effective_rank`` that of f~;
+        - ``f_grad_norm_td`` and ``f_grad_norm_representation``: the norms of the gradients that the TD loss and
+          eq. 18 send into f (the TD one is 0 when ``critic_trains_encoder=False``);
+        - ``q_mean``, ``q_target_mean`` and ``q_head_gap``: the mean Q(x_t, a_t) of the heads, the mean TD target (no
+          bonus) and the mean |Q_1 - Q_2| between the first two heads (how much clipped double Q clips);
+        - ``ent_coef``: SAC's entropy coefficient alpha_ent.
+
+        :param data: the batch (default: a fresh one of ``batch_size`` from the buffer)
+        :return: name -> value
+        """
+        policy = self.policy
+        with diagnostics.preserved_rng(self.device):
+            if data is None:
+                data = self.sample_batch(self.batch_size)
+            history = policy.history_features(data.observations, data.history_actions, data.history_mask)
+            with th.no_grad():
+                next_history = policy.history_features(
+                    data.next_observations, data.next_history_actions, data.next_history_mask
+                )
+            f_normalized = policy.embed_history(history, data.actions)
+            g_positive, g_negatives = self.next_observation_embeddings(data.next_observations)
+            positive, log_partition, energies = energy_terms(f_normalized, g_positive, g_negatives, self.energy_lambda)
+            loss = (-positive + self.normalization_coef * log_partition.pow(2)).mean()
+            ent_coef = self.ent_coef_tensor if self.log_ent_coef is None else th.exp(self.log_ent_coef.detach())
+            target_q = self.td_target(data, next_history, ent_coef, None, "none", 0.0)
+            phi = policy.phi(f_normalized)
+            q = self.critic(phi)
+            f_parameters = list(policy.history_encoder.parameters())
+            rows = th.arange(len(energies), device=self.device)  # row i's own o_{t+1} is negative i
+            values = {
+                "contrastive_accuracy": float((energies.argmax(dim=1) == rows).float().mean()),
+                "energy_positive": float(positive.detach().mean()),
+                "energy_log_partition_sq": float(log_partition.detach().pow(2).mean()),
+                "phi_effective_rank": diagnostics.effective_rank(phi),
+                "phi_effective_rank_centered": diagnostics.effective_rank(phi - phi.mean(dim=0, keepdim=True)),
+                "f_effective_rank": diagnostics.effective_rank(f_normalized),
+                "f_grad_norm_representation": diagnostics.gradient_norm(loss, f_parameters, retain_graph=True),
+                "f_grad_norm_td": 0.0,
+                "q_mean": float(q.detach().mean()),
+                "q_target_mean": float(target_q.mean()),
+                "q_head_gap": float((q[:, 0] - q[:, 1]).detach().abs().mean()) if q.shape[1] > 1 else 0.0,
+                "ent_coef": float(ent_coef.reshape(-1)[0]),
+            }
+            if self.critic_trains_encoder:
+                values["f_grad_norm_td"] = diagnostics.gradient_norm(soft_q_loss(q, target_q), f_parameters)
+        return values
 
     def gradient_step(
         self,
@@ -792,6 +865,19 @@ class EPR(OffPolicyAlgorithm):
         :param next_observations: the windows x_{t+1} (their last step is o_{t+1})
         :param extra_observations: the extra negatives (None: sampled here when ``n_extra_negatives > 0``)
         """
+        g_positive, g_negatives = self.next_observation_embeddings(next_observations, extra_observations)
+        return representation_loss(f_normalized, g_positive, g_negatives, self.energy_lambda, self.normalization_coef)
+
+    def next_observation_embeddings(
+        self, next_observations: Any, extra_observations: Any = None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        g(o_{t+1}) of each row, ``(B, d)``, and g(o_i) of eq. 18's m negatives, ``(m, d)``: the batch's o_{t+1}
+        first, then ``n_extra_negatives`` observations from the buffer.
+
+        :param next_observations: the windows x_{t+1} (their last step is o_{t+1})
+        :param extra_observations: the extra negatives (None: sampled here when ``n_extra_negatives > 0``)
+        """
         if isinstance(next_observations, dict):
             next_obs: Any = {key: value[:, -1] for key, value in next_observations.items()}
         else:
@@ -801,7 +887,7 @@ class EPR(OffPolicyAlgorithm):
         if self.n_extra_negatives > 0:
             extra = self.sample_extra_negatives() if extra_observations is None else extra_observations
             g_negatives = th.cat([g_positive, self.policy.embed_observation(extra)], dim=0)
-        return representation_loss(f_normalized, g_positive, g_negatives, self.energy_lambda, self.normalization_coef)
+        return g_positive, g_negatives
 
     def representation_step(self, data: HistoryReplayBufferSamples) -> th.Tensor:
         """One extra update of f and g on eq. 18 alone (``representation_updates > 1``)."""

@@ -67,10 +67,28 @@ def representation_loss(
     :param normalization_coef: alpha, the weight of the normalisation term
     :return: the scalar loss
     """
+    positive_energy, log_partition, _ = energy_terms(f_normalized, g_positive, g_negatives, energy_lambda)
+    return (-positive_energy + normalization_coef * log_partition.pow(2)).mean()
+
+
+def energy_terms(
+    f_normalized: th.Tensor, g_positive: th.Tensor, g_negatives: th.Tensor, energy_lambda: float
+) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    r"""
+    The parts of eq. 18 for each row: the positive energy :math:`\tilde f^\top g(o_{t+1}) + \lambda`, the log
+    partition :math:`\log \tfrac1m \sum_i \exp(\tilde f^\top g(o_i) + \lambda)` and the ``(B, m)`` energies
+    against every negative.
+
+    :param f_normalized: f~(x_t, a_t), ``(B, d)``
+    :param g_positive: g(o_{t+1}), ``(B, d)``
+    :param g_negatives: g(o_i) of the m negatives, ``(m, d)``
+    :param energy_lambda: lambda
+    :return: positive energies ``(B,)``, log partitions ``(B,)``, energies ``(B, m)``
+    """
     positive_energy = (f_normalized * g_positive).sum(dim=1) + energy_lambda
     energies = f_normalized @ g_negatives.T + energy_lambda  # (B, m)
     log_partition = th.logsumexp(energies, dim=1) - math.log(g_negatives.shape[0])
-    return (-positive_energy + normalization_coef * log_partition.pow(2)).mean()
+    return positive_energy, log_partition, energies
 
 
 def random_features(f_normalized: th.Tensor, random_directions: th.Tensor, energy_lambda: float) -> th.Tensor:

@@ -1,0 +1,114 @@
+"""
+Report of EPR's learning diagnostics for chosen runs: a table per run and one figure of every diagnostic over time.
+
+    python -m benchmarks.compare --algos epr --envs HalfCheetahNoVel-v5 --seeds 0 --steps 50000 \\
+        --eval-freq 5000 --eval-episodes 10 --diagnostics --out benchmarks/results/diagnose
+    python -m benchmarks.diagnose benchmarks/results/diagnose/runs/*.json --out benchmarks/results/diagnose
+
+The runs come from ``benchmarks.compare --diagnostics``: at every evaluation, sb3_epr's ``DiagnosticsCallback``
+records the critic's Q bias against the discounted return obtained (on 5 deterministic episodes), and on a batch
+from the buffer the contrastive accuracy, eq. 18's two terms, phi's effective rank, the gradient norms that the TD
+loss and eq. 18 send into f, the twin heads' gap and the entropy coefficient (see ``sb3_epr.epr.diagnostics``).
+This script prints them next to the evaluation return, and writes ``<out>/diagnose.json``, ``<out>/diagnose.md``
+and ``<out>/diagnose.png``.
+"""
+
+import argparse
+import json
+import pathlib
+import shlex
+import sys
+from typing import Any
+
+import numpy as np
+
+from benchmarks.compare import load_run
+from benchmarks.protocol import RunResult
+
+# the columns of the table and the panels of the figure, in the order a reader checks them
+METRICS: dict[str, str] = {
+    "return": "evaluation return",
+    "q_bias": "Q - G (counted steps)",
+    "q_bias_relative": "(Q - G) / mean abs(G)",
+    "q_head_gap": "abs(Q1 - Q2) on a batch",
+    "contrastive_accuracy": "contrastive accuracy",
+    "energy_positive": "eq. 18 positive energy",
+    "energy_log_partition_sq": "eq. 18 (log Z)^2",
+    "phi_effective_rank": "phi effective rank",
+    "phi_effective_rank_centered": "centred phi effective rank",
+    "f_effective_rank": "f~ effective rank",
+    "f_grad_norm_td": "norm of grad f from TD",
+    "f_grad_norm_representation": "norm of grad f from eq. 18",
+    "ent_coef": "entropy coefficient",
+}
+
+
+def run_rows(run: RunResult) -> list[dict[str, float]]:
+    """One row per diagnostics record of ``run``, with the evaluation return of the same step."""
+    records = run.extra.get("diagnostics") or []
+    if not records:
+        raise ValueError(f"{run.algo} {run.env} seed {run.seed} has no diagnostics: run it with compare --diagnostics")
+    returns = dict(zip(run.timesteps, run.mean_returns, strict=True))
+    return [{"timesteps": r["timesteps"], "return": returns.get(int(r["timesteps"]), float("nan")), **r} for r in records]
+
+
+def markdown(runs: dict[str, list[dict[str, float]]], header: str) -> str:
+    """A table per run: one row per evaluation, one column per metric."""
+    lines = [header, ""]
+    names = list(METRICS)
+    for name, rows in runs.items():
+        lines += [f"**{name}**", "", "| steps | " + " | ".join(METRICS[n] for n in names) + " |"]
+        lines.append("|---" * (len(names) + 1) + "|")
+        for row in rows:
+            cells = [f"{row.get(n, float('nan')):.3g}" for n in names]
+            lines.append(f"| {int(row['timesteps'])} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot(runs: dict[str, list[dict[str, float]]], path: pathlib.Path) -> None:
+    """Every metric against env steps, one line per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    columns = 4
+    rows = int(np.ceil(len(METRICS) / columns))
+    fig, axes = plt.subplots(rows, columns, figsize=(4 * columns, 2.8 * rows), squeeze=False)
+    for ax, (metric, title) in zip(axes.flat, METRICS.items(), strict=False):
+        for name, records in runs.items():
+            ax.plot([r["timesteps"] for r in records], [r.get(metric, np.nan) for r in records], marker=".", label=name)
+        ax.set_title(title, fontsize=9)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(METRICS):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", type=pathlib.Path, help="run files of benchmarks.compare --diagnostics")
+    parser.add_argument("--out", type=pathlib.Path, required=True, help="folder of diagnose.json, .md and .png")
+    args = parser.parse_args(argv)
+    runs: dict[str, list[dict[str, float]]] = {}
+    for path in args.runs:
+        run = load_run(path)
+        runs[f"{run.algo} {run.env} s{run.seed}"] = run_rows(run)
+    command = shlex.join(argv if argv is not None else sys.argv[1:])
+    header = f"Diagnostics at each evaluation. Command: `python -m benchmarks.diagnose {command}`."
+    args.out.mkdir(parents=True, exist_ok=True)
+    table = markdown(runs, header)
+    (args.out / "diagnose.md").write_text(table)
+    (args.out / "diagnose.json").write_text(json.dumps({"command": command, "runs": runs}, indent=1))
+    plot(runs, args.out / "diagnose.png")
+    print(table)
+    print(f"wrote {args.out / 'diagnose.json'}, {args.out / 'diagnose.md'}, {args.out / 'diagnose.png'}")
+    return {"runs": runs}
+
+
+if __name__ == "__main__":
+    main()
