@@ -126,9 +126,18 @@ class RandomFeatureCritic(nn.Module):
     :param hidden_dim: the width of W3 (the paper's critic size (1024, 1) means hidden_dim=1024)
     :param n_critics: number of heads (2 for clipped double Q, as in SAC)
     :param activation_fn: sigma
+    :param layer_norm: normalise each head's W3^T phi over its ``hidden_dim`` units (LayerNorm with a per-head
+        scale and shift) before sigma: ``sigma(LN_j(W3_j^T phi))``
     """
 
-    def __init__(self, n_features: int, hidden_dim: int, n_critics: int = 2, activation_fn: type[nn.Module] = nn.ReLU):
+    def __init__(
+        self,
+        n_features: int,
+        hidden_dim: int,
+        n_critics: int = 2,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        layer_norm: bool = False,
+    ):
         super().__init__()
         self.n_critics = n_critics
         self.hidden_dim = hidden_dim
@@ -137,13 +146,21 @@ class RandomFeatureCritic(nn.Module):
         self.activation = activation_fn()
         self.out_weight = nn.Parameter(th.empty(n_critics, hidden_dim))  # w2 of every head
         nn.init.uniform_(self.out_weight, -1.0 / math.sqrt(hidden_dim), 1.0 / math.sqrt(hidden_dim))
+        self.layer_norm = layer_norm
+        if layer_norm:  # created after the other parameters: the default heads draw the same initial weights
+            self.norm_scale = nn.Parameter(th.ones(n_critics, hidden_dim))
+            self.norm_shift = nn.Parameter(th.zeros(n_critics, hidden_dim))
 
     def forward(self, phi: th.Tensor) -> th.Tensor:
         """
         :param phi: ``(B, n)``
         :return: Q of every head, ``(B, n_critics)``
         """
-        hidden = self.activation(self.hidden(phi)).view(-1, self.n_critics, self.hidden_dim)
+        pre_activation = self.hidden(phi).view(-1, self.n_critics, self.hidden_dim)
+        if self.layer_norm:
+            normalized = F.layer_norm(pre_activation, (self.hidden_dim,))
+            pre_activation = normalized * self.norm_scale + self.norm_shift
+        hidden = self.activation(pre_activation)
         return self.linear(phi) + (hidden * self.out_weight).sum(dim=2)
 
 
@@ -193,6 +210,8 @@ class EPRPolicy(BasePolicy):
         :mod:`sb3_epr.common.history_encoders`). The actor reads the concatenated window in every case.
     :param history_encoder_kwargs: widths of the sequence encoder (``hidden_dim`` for ``"gru"``; ``model_dim``,
         ``n_heads``, ``n_layers``, ``ff_dim`` for ``"transformer"``)
+    :param layer_norm: a LayerNorm after every hidden layer of f and g (before the activation, as DroQ and
+        SimBa do) and in the critic heads (:class:`RandomFeatureCritic`); the actor is SAC's, unchanged
     """
 
     actor: Actor
@@ -227,6 +246,7 @@ class EPRPolicy(BasePolicy):
         n_critics: int = 2,
         history_encoder: str = "mlp",
         history_encoder_kwargs: dict[str, Any] | None = None,
+        layer_norm: bool = False,
     ):
         if not isinstance(action_space, spaces.Box):
             raise TypeError(f"EPR is for continuous control: the action space must be a gymnasium Box, got {action_space}")
@@ -282,6 +302,9 @@ class EPRPolicy(BasePolicy):
         self.n_critics = n_critics
         self.history_encoder_kind = history_encoder
         self.history_encoder_kwargs = dict(history_encoder_kwargs or {})
+        if not isinstance(layer_norm, bool):
+            raise TypeError(f"layer_norm must be True or False, got {layer_norm!r}")
+        self.layer_norm = layer_norm
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -294,8 +317,10 @@ class EPRPolicy(BasePolicy):
         length = self.history_length
         self.history_dim = length * step_dim + (length - 1) * action_dim + (length if length > 1 else 0)
 
+        norms: list[type[nn.Module]] = [nn.LayerNorm] if self.layer_norm else []
+
         def mlp(in_dim: int, widths: list[int], out_dim: int) -> nn.Sequential:
-            return nn.Sequential(*create_mlp(in_dim, out_dim, list(widths), self.activation_fn))
+            return nn.Sequential(*create_mlp(in_dim, out_dim, list(widths), self.activation_fn, post_linear_modules=norms))
 
         def make_f() -> nn.Module:
             if self.history_encoder_kind == "mlp":
@@ -315,8 +340,9 @@ class EPRPolicy(BasePolicy):
         self.register_buffer("random_directions", th.randn(self.n_random_features, self.embedding_dim))
 
         hidden_dim = _as_hidden_dim(self.net_arch["qf"])
-        self.critic = RandomFeatureCritic(self.n_random_features, hidden_dim, self.n_critics, self.activation_fn)
-        self.critic_target = RandomFeatureCritic(self.n_random_features, hidden_dim, self.n_critics, self.activation_fn)
+        critic_args = (self.n_random_features, hidden_dim, self.n_critics, self.activation_fn, self.layer_norm)
+        self.critic = RandomFeatureCritic(*critic_args)
+        self.critic_target = RandomFeatureCritic(*critic_args)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
 
@@ -370,6 +396,7 @@ class EPRPolicy(BasePolicy):
                 n_critics=self.n_critics,
                 history_encoder=self.history_encoder_kind,
                 history_encoder_kwargs=self.history_encoder_kwargs,
+                layer_norm=self.layer_norm,
             )
         )
         return data
