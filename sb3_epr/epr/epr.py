@@ -534,6 +534,11 @@ class EPR(OffPolicyAlgorithm):
             "critic_trains_encoder": self.critic_trains_encoder,
             "model_learning_rate": self.model_learning_rate,
         }
+        if self.policy_kwargs.get("encoder_per_head") and getattr(self, "_has_elliptical_bonus", False):
+            raise ValueError(
+                "policy_kwargs encoder_per_head=True does not work with the elliptical bonus (bonus_coef > 0): Sigma "
+                "is built on one phi; use bonus_coef=0 or the shared f"
+            )
         super()._setup_model()
         self._create_aliases()
         if getattr(self, "_has_elliptical_bonus", False):
@@ -735,8 +740,11 @@ class EPR(OffPolicyAlgorithm):
             q = self.critic(phi)
             f_parameters = list(policy.history_encoder.parameters())
             rows = th.arange(len(energies), device=self.device)  # row i's own o_{t+1} is negative i
+            if energies.dim() == 3:  # an f per head: accuracy over every head, ranks of the first head's
+                rows = rows.unsqueeze(1)
+                phi, f_normalized = phi[:, 0], f_normalized[:, 0]
             values = {
-                "contrastive_accuracy": float((energies.argmax(dim=1) == rows).float().mean()),
+                "contrastive_accuracy": float((energies.argmax(dim=-1) == rows).float().mean()),
                 "energy_positive": float(positive.detach().mean()),
                 "energy_log_partition_sq": float(log_partition.detach().pow(2).mean()),
                 "phi_effective_rank": diagnostics.effective_rank(phi),

@@ -59,7 +59,8 @@ def representation_loss(
     f~^T g + lambda (eq. 18 prints ``+ lambda`` after the minus sign; as a constant it does not change the
     gradients). All B x m scores come from one matmul.
 
-    :param f_normalized: f~(x_t, a_t), shape ``(B, d)``, unit norm
+    :param f_normalized: f~(x_t, a_t), shape ``(B, d)``, unit norm; or ``(B, K, d)`` with an f per critic head,
+        whose K losses are summed (each f gets the gradient of its own eq. 18)
     :param g_positive: g(o_{t+1}) of each row, shape ``(B, d)``
     :param g_negatives: g(o_i) of the m negatives o_i ~ p(o), shape ``(m, d)`` (the batch's next observations,
         optionally with extra observations from the buffer)
@@ -68,7 +69,8 @@ def representation_loss(
     :return: the scalar loss
     """
     positive_energy, log_partition, _ = energy_terms(f_normalized, g_positive, g_negatives, energy_lambda)
-    return (-positive_energy + normalization_coef * log_partition.pow(2)).mean()
+    loss = -positive_energy + normalization_coef * log_partition.pow(2)
+    return loss.mean() if loss.dim() == 1 else loss.mean(dim=0).sum()
 
 
 def energy_terms(
@@ -79,15 +81,18 @@ def energy_terms(
     partition :math:`\log \tfrac1m \sum_i \exp(\tilde f^\top g(o_i) + \lambda)` and the ``(B, m)`` energies
     against every negative.
 
-    :param f_normalized: f~(x_t, a_t), ``(B, d)``
+    :param f_normalized: f~(x_t, a_t), ``(B, d)`` (or ``(B, K, d)``: an f per critic head)
     :param g_positive: g(o_{t+1}), ``(B, d)``
     :param g_negatives: g(o_i) of the m negatives, ``(m, d)``
     :param energy_lambda: lambda
-    :return: positive energies ``(B,)``, log partitions ``(B,)``, energies ``(B, m)``
+    :return: positive energies ``(B,)``, log partitions ``(B,)``, energies ``(B, m)`` (``(B, K)``, ``(B, K)`` and
+        ``(B, K, m)`` with an f per head)
     """
-    positive_energy = (f_normalized * g_positive).sum(dim=1) + energy_lambda
+    if f_normalized.dim() == 3:
+        g_positive = g_positive.unsqueeze(1)
+    positive_energy = (f_normalized * g_positive).sum(dim=-1) + energy_lambda
     energies = f_normalized @ g_negatives.T + energy_lambda  # (B, m)
-    log_partition = th.logsumexp(energies, dim=1) - math.log(g_negatives.shape[0])
+    log_partition = th.logsumexp(energies, dim=-1) - math.log(g_negatives.shape[0])
     return positive_energy, log_partition, energies
 
 
@@ -102,14 +107,14 @@ def random_features(f_normalized: th.Tensor, random_directions: th.Tensor, energ
     (exp(80) ~ 5e34) so nothing overflows even in float32. With the unit-norm f~ of eq. 18 the exponent is
     bounded by ||omega_i|| + |lambda - 1/2| anyway.
 
-    :param f_normalized: f~(x, a), ``(B, d)``
+    :param f_normalized: f~(x, a), ``(B, d)`` (or ``(B, K, d)``: an f per critic head)
     :param random_directions: omega, ``(n, d)``, drawn once from N(0, I_d) and never trained
     :param energy_lambda: lambda
-    :return: phi, ``(B, n)``
+    :return: phi, ``(B, n)`` (or ``(B, K, n)``)
     """
     n_features = random_directions.shape[0]
     log_phi = (
-        (energy_lambda - 0.5) * f_normalized.pow(2).sum(dim=1, keepdim=True)
+        (energy_lambda - 0.5) * f_normalized.pow(2).sum(dim=-1, keepdim=True)
         + f_normalized @ random_directions.T
         - 0.5 * math.log(n_features)
     )
@@ -153,15 +158,38 @@ class RandomFeatureCritic(nn.Module):
 
     def forward(self, phi: th.Tensor) -> th.Tensor:
         """
-        :param phi: ``(B, n)``
+        :param phi: ``(B, n)`` shared by the heads, or ``(B, n_critics, n)``: head j reads ``phi[:, j]`` (an f per head)
         :return: Q of every head, ``(B, n_critics)``
         """
-        pre_activation = self.hidden(phi).view(-1, self.n_critics, self.hidden_dim)
+        if phi.dim() == 3:  # one phi per head: the same weights, applied head by head
+            n_features = phi.shape[-1]
+            w3 = self.hidden.weight.view(self.n_critics, self.hidden_dim, n_features)
+            pre_activation = th.einsum("bjn,jhn->bjh", phi, w3) + self.hidden.bias.view(self.n_critics, self.hidden_dim)
+            linear = th.einsum("bjn,jn->bj", phi, self.linear.weight) + self.linear.bias
+        else:
+            pre_activation = self.hidden(phi).view(-1, self.n_critics, self.hidden_dim)
+            linear = self.linear(phi)
         if self.layer_norm:
             normalized = F.layer_norm(pre_activation, (self.hidden_dim,))
             pre_activation = normalized * self.norm_scale + self.norm_shift
         hidden = self.activation(pre_activation)
-        return self.linear(phi) + (hidden * self.out_weight).sum(dim=2)
+        return linear + (hidden * self.out_weight).sum(dim=2)
+
+
+class EncoderPerHead(nn.Module):
+    """
+    K copies of f, one per critic head, each with its own weights: ``(B, *) -> (B, K, d)``. Head j's phi then comes
+    from its own f_j, so the twin heads of clipped double Q disagree as SAC's independent critics do.
+
+    :param encoders: the K encoders f_1..f_K
+    """
+
+    def __init__(self, encoders: list[nn.Module]):
+        super().__init__()
+        self.encoders = nn.ModuleList(encoders)
+
+    def forward(self, inputs: th.Tensor) -> th.Tensor:
+        return th.stack([encoder(inputs) for encoder in self.encoders], dim=1)
 
 
 def _as_hidden_dim(qf_arch: list[int] | int) -> int:
@@ -212,6 +240,9 @@ class EPRPolicy(BasePolicy):
         ``n_heads``, ``n_layers``, ``ff_dim`` for ``"transformer"``)
     :param layer_norm: a LayerNorm after every hidden layer of f and g (before the activation, as DroQ and
         SimBa do) and in the critic heads (:class:`RandomFeatureCritic`); the actor is SAC's, unchanged
+    :param encoder_per_head: give each of the ``n_critics`` heads its own f (:class:`EncoderPerHead`), each trained
+        by its own eq. 18 and its head's TD loss; f~ and phi then have a head axis, ``(B, K, d)`` and ``(B, K, n)``.
+        By default the heads share f and phi (only w1, W3, w2 differ). Not with the elliptical bonus
     """
 
     actor: Actor
@@ -247,6 +278,7 @@ class EPRPolicy(BasePolicy):
         history_encoder: str = "mlp",
         history_encoder_kwargs: dict[str, Any] | None = None,
         layer_norm: bool = False,
+        encoder_per_head: bool = False,
     ):
         if not isinstance(action_space, spaces.Box):
             raise TypeError(f"EPR is for continuous control: the action space must be a gymnasium Box, got {action_space}")
@@ -305,6 +337,9 @@ class EPRPolicy(BasePolicy):
         if not isinstance(layer_norm, bool):
             raise TypeError(f"layer_norm must be True or False, got {layer_norm!r}")
         self.layer_norm = layer_norm
+        if not isinstance(encoder_per_head, bool):
+            raise TypeError(f"encoder_per_head must be True or False, got {encoder_per_head!r}")
+        self.encoder_per_head = encoder_per_head
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -331,8 +366,11 @@ class EPRPolicy(BasePolicy):
             head = mlp(encoder.features_dim + action_dim, self.net_arch["f"], self.embedding_dim)
             return WindowEmbedding(encoder, head, length, step_dim, action_dim)
 
-        self.history_encoder = make_f()  # f
-        self.history_encoder_target = make_f()
+        def make_encoder() -> nn.Module:
+            return EncoderPerHead([make_f() for _ in range(self.n_critics)]) if self.encoder_per_head else make_f()
+
+        self.history_encoder = make_encoder()  # f (or f_1..f_K)
+        self.history_encoder_target = make_encoder()
         self.history_encoder_target.load_state_dict(self.history_encoder.state_dict())
         self.history_encoder_target.requires_grad_(False)
         self.observation_encoder = mlp(step_dim, self.net_arch["g"], self.embedding_dim)  # g
@@ -397,6 +435,7 @@ class EPRPolicy(BasePolicy):
                 history_encoder=self.history_encoder_kind,
                 history_encoder_kwargs=self.history_encoder_kwargs,
                 layer_norm=self.layer_norm,
+                encoder_per_head=self.encoder_per_head,
             )
         )
         return data
@@ -432,14 +471,14 @@ class EPRPolicy(BasePolicy):
 
     def embed_history(self, history: th.Tensor, actions: th.Tensor, target: bool = False) -> th.Tensor:
         """
-        f~(x_t, a_t) = f / ||f||.
+        f~(x_t, a_t) = f / ||f||, ``(B, d)`` (``(B, K, d)`` with ``encoder_per_head``).
 
         :param history: the window's features from :meth:`history_features`
         :param actions: a_t, scaled to [-1, 1]
         :param target: read the slow target copy of f (Polyak, ``model_tau``)
         """
         encoder = self.history_encoder_target if target else self.history_encoder
-        return F.normalize(encoder(th.cat([history, actions], dim=1)), dim=1)
+        return F.normalize(encoder(th.cat([history, actions], dim=1)), dim=-1)
 
     def embed_observation(self, observations: PyTorchObs) -> th.Tensor:
         """g(o): ``(N, *obs_shape)`` -> ``(N, d)``."""
