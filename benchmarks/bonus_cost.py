@@ -11,14 +11,13 @@ Prints a table and writes ``benchmarks/results/bonus_cost.json``.
     .venv/bin/python -m benchmarks.bonus_cost
 """
 
-import argparse
-import json
 import pathlib
 import time
 
 import numpy as np
 import torch as th
 
+from benchmarks.protocol import arguments, write_json
 from benchmarks.speed import PAPER_EPR  # the paper's network sizes, in one place
 from sb3_epr import EPR
 from sb3_epr.common.bonus import ConfidenceBonusCallback
@@ -76,13 +75,12 @@ def measure(n: int, updates: int, rounds: int, refresh_interval: int, paper: boo
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = arguments(__doc__, out=RESULTS / "bonus_cost.json")
     parser.add_argument("--sizes", type=int, nargs="+", default=[256, 1024])
     parser.add_argument("--updates", type=int, default=10, help="updates per timed block")
     parser.add_argument("--rounds", type=int, default=20, help="paired (plain, bonus) blocks per size")
     parser.add_argument("--refresh-interval", type=int, default=1000)
     parser.add_argument("--paper-rounds", type=int, default=6, help="rounds of the paper-size row (0: skip it)")
-    parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "bonus_cost.json")
     args = parser.parse_args()
     th.set_num_threads(1)
     rows = [measure(n, args.updates, args.rounds, args.refresh_interval) for n in args.sizes]
@@ -95,7 +93,7 @@ def main() -> None:
               f"{r['update_s'] * 1e3:>11.2f}{r['update_with_bonus_s'] * 1e3:>11.2f}{r['solve_s'] * 1e3:>10.2f}"
               f"{r['rebuild_s'] * 1e3:>12.1f}{r['overhead_measured']:>18.1%}{r['overhead_solve']:>18.1%}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(dict(args={**vars(args), "out": str(args.out)}, rows=rows), indent=1, default=str))
+    write_json(args.out, dict(args=vars(args), rows=rows))
 
 
 if __name__ == "__main__":

@@ -5,13 +5,19 @@ Benchmark grid: algorithms x envs x seeds on Ray, every run an rl-zoo3 training 
     python -m benchmarks.compare --envs HalfCheetahNoVel-v5 --steps 200000 --seeds 0 1 2 3 \\
         --eval-freq 5000 --eval-episodes 10 --epr-config zoo_configs/epr_paper.yml --gpus-per-run 0.25
     python -m benchmarks.compare --address auto                          # on a running Ray cluster
+    python -m benchmarks.compare --config learning                       # a named configuration (CONFIGURATIONS)
 
 Algorithms (``--algos``): EPR (``zoo_configs/epr.yml``); SB3 SAC; sb3-contrib TQC and CrossQ; SAC on rl-zoo3's
 ``HistoryWrapper`` (the paper's "MLP history" baseline) and sb3-contrib RecurrentPPO, both on POMDP ids only
 (``*NoVel*``, ``*-pomdp-*``), as are SAC+GRU and SAC+Transformer (SAC on the same HistoryWrapper with a GRU or a
 causal Transformer features extractor, ``sb3_epr.common.history_encoders``) and EPR+GRU (EPR with a GRU in its
 history encoder f, ``zoo_configs/benchmark/epr_gru.yml``). The peers' hyper-parameters are in
-``zoo_configs/benchmark/<algo>.yml`` (rl-zoo3's own entries where it has one).
+``zoo_configs/benchmark/<algo>.yml`` (rl-zoo3's own entries where it has one). SAC (SB3) is SB3's SAC at its own
+defaults (``zoo_configs/benchmark/sac_sb3.yml``); EPR (detached) and EPR (compiled) are EPR with
+``critic_trains_encoder=False`` or ``compile_update=True``.
+
+``--config NAME`` takes the settings of a named configuration (:data:`CONFIGURATIONS`: algorithms, envs, seeds,
+steps, evaluation protocol, ``--params``, results folder); options given with it override them.
 
 Each run is ``python -m sb3_epr.zoo train --algo A --env E --seed S -n STEPS --eval-freq N --eval-episodes K``,
 executed inside a Ray task (one CPU each, ``--gpus-per-run`` GPUs): the evaluation protocol is rl-zoo3's
@@ -27,9 +33,8 @@ shared envs. A run's score is its mean deterministic return over its last ``--fi
 averages the last 4). Each run's wall time (``wall_s``, evaluations included) is stored with it, and the table's
 cost column gives each algorithm's env steps per second of wall time over its runs. It writes
 ``<out>/compare.json``, ``<out>/compare.md`` (the table), and PNGs: learning curves (IQM over seeds, 95% CI),
-aggregate metrics and probability of improvement. ``--docs-page`` copies the table into the docs' benchmarks page
-(or ``--docs-page PATH`` into PATH; ``--readme PATH`` is an alias) between ``<!-- compare:start -->`` and
-``<!-- compare:end -->``.
+aggregate metrics and probability of improvement. ``--docs-page PATH`` copies the table into the page PATH between
+``<!-- NAME:start -->`` and ``<!-- NAME:end -->`` (``--docs-block NAME``, default ``compare``).
 """
 
 import argparse
@@ -41,7 +46,7 @@ import shlex
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -51,15 +56,17 @@ from benchmarks.protocol import (
     env_steps_per_second,
     final_score,
     improvement_probability,
+    arguments,
     interval_estimates,
     iqm,
     iqm_intervals,
-    is_run_record,
     plot_curves,
+    write_json,
+    write_text,
 )
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-RESULTS = ROOT / "benchmarks" / "results" / "compare"
+RESULTS = ROOT / "benchmarks" / "results"
 CONFIGS = ROOT / "zoo_configs"
 
 
@@ -69,7 +76,6 @@ def block_markers(block: str) -> tuple[str, str]:
 
 
 README_START, README_END = block_markers("compare")  # the default block's markers
-DOCS_PAGE = ROOT / "docs" / "guide" / "benchmarks.md"
 
 
 @dataclass(frozen=True)
@@ -81,12 +87,14 @@ class AlgoSpec:
     :param config: the rl-zoo3 ``--conf-file``
     :param label: name in tables and plots
     :param pomdp_only: run it on POMDP env ids only
+    :param params: rl-zoo3 ``-params`` overrides of this algorithm, before the grid's ``--params``
     """
 
     zoo_algo: str
     config: pathlib.Path
     label: str
     pomdp_only: bool = False
+    params: tuple[str, ...] = field(default=())
 
 
 ALGOS: dict[str, AlgoSpec] = {
@@ -99,6 +107,41 @@ ALGOS: dict[str, AlgoSpec] = {
     "sac_gru": AlgoSpec("sac", CONFIGS / "benchmark" / "sac_gru.yml", "SAC+GRU", pomdp_only=True),
     "sac_transformer": AlgoSpec("sac", CONFIGS / "benchmark" / "sac_transformer.yml", "SAC+Transformer", pomdp_only=True),
     "epr_gru": AlgoSpec("epr", CONFIGS / "benchmark" / "epr_gru.yml", "EPR+GRU", pomdp_only=True),
+    "epr_detached": AlgoSpec("epr", CONFIGS / "epr.yml", "EPR (detached)", params=("critic_trains_encoder:False",)),
+    "epr_compiled": AlgoSpec("epr", CONFIGS / "epr.yml", "EPR (compiled)", params=("compile_update:True",)),
+    "sac_sb3": AlgoSpec("sac", CONFIGS / "benchmark" / "sac_sb3.yml", "SAC (SB3)"),
+    "sac_sb3_history": AlgoSpec(
+        "sac",
+        CONFIGS / "benchmark" / "sac_sb3.yml",
+        "SAC (SB3)+history",
+        pomdp_only=True,
+        params=("env_wrapper:[{'rl_zoo3.wrappers.HistoryWrapper':{'horizon':4}}]",),
+    ),
+}
+
+# Named configurations (--config NAME): the settings of a grid whose results are committed, so that its command
+# stays short. "learning": EPR against SB3's SAC on Pendulum-v1 and its POMDP, EPR's ablations (f detached from
+# the critic, the compiled update) beside it; "pomdp_learning": EPR (L = 4) against SB3's SAC on HopperNoVel-v5.
+CONFIGURATIONS: dict[str, dict[str, Any]] = {
+    "learning": dict(
+        algos=["epr", "epr_detached", "epr_compiled", "sac_sb3", "sac_sb3_history"],
+        envs=["Pendulum-v1", "PendulumNoVel-v1"],
+        seeds=[0, 1, 2],
+        steps=20_000,
+        eval_freq=2_000,
+        eval_episodes=5,
+        out=RESULTS / "learning",
+    ),
+    "pomdp_learning": dict(
+        algos=["epr", "sac_sb3"],
+        envs=["HopperNoVel-v5"],
+        seeds=[0, 1],
+        steps=50_000,
+        eval_freq=5_000,
+        eval_episodes=5,
+        params=["learning_starts:5000"],
+        out=RESULTS / "pomdp_learning",
+    ),
 }
 
 
@@ -126,7 +169,7 @@ def grid(algos: list[str], envs: list[str], seeds: list[int]) -> list[tuple[str,
 def zoo_arguments(spec: dict[str, Any], log_folder: str) -> list[str]:
     """The ``python -m sb3_epr.zoo`` arguments of one run (the same for the grid and for a run by hand)."""
     algo = ALGOS[spec["algo"]]
-    config = spec["epr_config"] if spec["algo"] == "epr" else str(algo.config)
+    config = spec["epr_config"] if spec["algo"] in ("epr", "epr_detached", "epr_compiled") else str(algo.config)
     arguments = [
         "train",
         "--algo",
@@ -221,9 +264,8 @@ def protocol(spec: dict[str, Any]) -> dict[str, Any]:
 
 def run_result(record: dict[str, Any]) -> RunResult:
     """
-    The :class:`~benchmarks.protocol.RunResult` of what :func:`run_one` returns (also the schema of the run files
-    written before RunResult): ``config`` is the run's :func:`protocol`, the rest of the spec and the host go to
-    ``extra``.
+    The :class:`~benchmarks.protocol.RunResult` of what :func:`run_one` returns: ``config`` is the run's
+    :func:`protocol`, the rest of the spec and the host go to ``extra``.
 
     :param record: the spec plus ``timesteps``, ``mean_returns``, ``wall_s`` and ``host``
     """
@@ -243,12 +285,11 @@ def run_result(record: dict[str, Any]) -> RunResult:
 
 def load_run(path: pathlib.Path) -> RunResult:
     """
-    A stored run file (a RunResult record, or a record in the schema before it).
+    A stored run file (a :class:`~benchmarks.protocol.RunResult` record).
 
     :param path: ``<out>/runs/<key>.json``
     """
-    record = json.loads(path.read_text())
-    return RunResult.from_json(record) if is_run_record(record) else run_result(record)
+    return RunResult.from_json(json.loads(path.read_text()))
 
 
 def run_grid(
@@ -323,7 +364,7 @@ def run_grid(
             except Exception as error:  # a failed run is reported, the others go on
                 print(f"FAILED {key}: {error}", flush=True)
                 continue
-            (runs_dir / f"{key}.json").write_text(json.dumps(result.to_json(), indent=1))
+            write_json(runs_dir / f"{key}.json", result.to_json())
             results[key] = result
             print(f"done {key}: final {result.mean_returns[-1]:.1f} in {result.wall_s:.0f} s", flush=True)
         timings["runs_s"] = time.perf_counter() - start
@@ -511,37 +552,42 @@ def update_readme(readme: pathlib.Path, table: str, block: str = "compare") -> N
     start, end = text.find(opening), text.find(closing)
     if start < 0 or end < start:
         raise ValueError(f"{readme} has no {opening} ... {closing} block")
-    readme.write_text(text[: start + len(opening)] + "\n" + table + text[end:])
+    write_text(readme, text[: start + len(opening)] + "\n" + table + text[end:])
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = arguments(
+        __doc__,
+        seeds=[0, 1],
+        steps=5000,
+        eval_freq=500,
+        eval_episodes=5,
+        final_evals=4,
+        threads=1,
+        device="auto",
+        reps=2000,
+        out=RESULTS / "compare",
+        docs_page=None,
+        docs_block="compare",
+    )
+    parser.add_argument("--config", choices=list(CONFIGURATIONS), help="take the settings of a named configuration")
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
     parser.add_argument("--envs", nargs="+", default=["Pendulum-v1", "PendulumNoVel-v1"])
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
-    parser.add_argument("--steps", type=int, default=5000, help="env steps per run (rl-zoo3's -n)")
-    parser.add_argument("--eval-freq", type=int, default=500, help="evaluate every N env steps")
-    parser.add_argument("--eval-episodes", type=int, default=5, help="K deterministic episodes per evaluation")
-    parser.add_argument("--final-evals", type=int, default=4, help="a run's score averages its last evaluations")
     parser.add_argument("--epr-config", default=str(CONFIGS / "epr.yml"), help="EPR's rl-zoo3 config")
     parser.add_argument("--params", nargs="*", default=[], help="rl-zoo3 -params overrides for every run")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
-    parser.add_argument("--device", default="auto", help="torch device of each run (auto: cuda if available)")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local instance)")
     parser.add_argument("--num-cpus", type=int, default=None, help="local Ray: parallel runs (default: all cores)")
     parser.add_argument("--num-gpus", type=int, default=None, help="local Ray: GPUs to use (default: detected)")
     parser.add_argument("--gpus-per-run", type=float, default=0.0, help="GPU share of each run (e.g. 0.25)")
     parser.add_argument("--ship-code", action="store_true", help="cluster: upload this checkout as Ray working_dir")
-    parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
-    parser.add_argument("--out", type=pathlib.Path, default=RESULTS, help="results folder")
-    parser.add_argument("--docs-page", "--readme", dest="docs_page", type=pathlib.Path, nargs="?", const=DOCS_PAGE,
-                        default=None, help=f"copy the table into this page between the block's markers ({DOCS_PAGE})")
-    parser.add_argument("--docs-block", default="compare", help="the block of --docs-page: <!-- NAME:start --> ... end")
     parser.add_argument("--diagnostics", action="store_true",
                         help="EPR runs: Q bias and batch diagnostics at every evaluation (benchmarks.diagnose plots them)")
     parser.add_argument("--verbose", action="store_true", help="show the runs' output")
     parser.add_argument("--stored-only", action="store_true",
                         help="run nothing: summarise the stored runs (a grid that spans sessions, so far)")
+    config = parser.parse_known_args(argv)[0].config
+    if config is not None:
+        parser.set_defaults(**CONFIGURATIONS[config])
     return parser.parse_args(argv)
 
 
@@ -574,7 +620,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         commit=source_commit(),
         diagnostics=args.diagnostics,
     )
-    specs = [dict(algo=a, env=e, seed=s, **base) for a, e, s in grid(args.algos, args.envs, args.seeds)]
+    specs = [
+        {**base, "algo": a, "env": e, "seed": s, "params": [*ALGOS[a].params, *args.params]}
+        for a, e, s in grid(args.algos, args.envs, args.seeds)
+    ]
     timings: dict[str, float] = {}
     results = run_grid(specs, out, args, timings, run_missing=not args.stored_only)
     grid_wall = time.perf_counter() - start
@@ -596,7 +645,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f" {len(args.seeds)} seeds of it are."
         )
     table = markdown(summary, args.envs, labels, header)
-    (out / "compare.md").write_text(table)
+    write_text(out / "compare.md", table)
     plot_start = time.perf_counter()
     paths = plot(results, summary, args.algos, args.envs, args.seeds, out, args.reps)
     timings["plots_s"] = time.perf_counter() - plot_start
@@ -612,7 +661,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             **timings,
         },
     }
-    (out / "compare.json").write_text(json.dumps(report, indent=1, default=str))
+    write_json(out / "compare.json", report)
     if args.docs_page is not None:
         update_readme(args.docs_page, table, args.docs_block)
     print()

@@ -18,7 +18,6 @@ Example (the window study of ``docs/guide/pomdp_mujoco.md``)::
 
 import argparse
 import glob
-import json
 import pathlib
 import shlex
 import sys
@@ -30,11 +29,14 @@ from benchmarks.compare import load_run, update_readme
 from benchmarks.protocol import (
     FINAL_EVALS,
     RunResult,
+    arguments,
     env_steps_per_second,
     final_score,
     improvement_probability,
     interval_estimates,
     iqm_intervals,
+    write_json,
+    write_text,
 )
 
 # The settings two runs must share to be compared (their other settings are what a row varies)
@@ -176,14 +178,9 @@ def markdown(summary: dict[str, Any], header: str) -> str:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = arguments(__doc__, required=("out",), final_evals=FINAL_EVALS, reps=2000, docs_page=None, docs_block="cross_grid")
     parser.add_argument("--row", nargs=2, action="append", required=True, metavar=("LABEL", "GLOB"),
                         help="a row: its label and a glob of run files; the first row is compared to the others")
-    parser.add_argument("--final-evals", type=int, default=FINAL_EVALS, help="a run's score averages its last evaluations")
-    parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
-    parser.add_argument("--out", type=pathlib.Path, required=True, help="folder for cross_grid.json and cross_grid.md")
-    parser.add_argument("--docs-page", type=pathlib.Path, default=None, help="copy the table into this page")
-    parser.add_argument("--docs-block", default="cross_grid", help="the block of --docs-page: <!-- NAME:start --> ... end")
     return parser.parse_args(argv)
 
 
@@ -204,9 +201,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     table = markdown(summary, header)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "cross_grid.md").write_text(table)
+    write_text(args.out / "cross_grid.md", table)
     report = {"rows": dict(args.row), "final_evals": args.final_evals, "reps": args.reps, "summary": summary}
-    (args.out / "cross_grid.json").write_text(json.dumps(report, indent=1))
+    write_json(args.out / "cross_grid.json", report)
     if args.docs_page is not None:
         update_readme(args.docs_page, table, args.docs_block)
     print(table)

@@ -13,8 +13,6 @@ This script prints them next to the evaluation return, and writes ``<out>/diagno
 and ``<out>/diagnose.png``.
 """
 
-import argparse
-import json
 import pathlib
 import shlex
 import sys
@@ -23,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.compare import load_run
-from benchmarks.protocol import RunResult
+from benchmarks.protocol import RunResult, arguments, write_json, write_text
 
 # the columns of the table and the panels of the figure, in the order a reader checks them
 METRICS: dict[str, str] = {
@@ -90,9 +88,8 @@ def plot(runs: dict[str, list[dict[str, float]]], path: pathlib.Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = arguments(__doc__, required=("out",))
     parser.add_argument("runs", nargs="+", type=pathlib.Path, help="run files of benchmarks.compare --diagnostics")
-    parser.add_argument("--out", type=pathlib.Path, required=True, help="folder of diagnose.json, .md and .png")
     args = parser.parse_args(argv)
     runs: dict[str, list[dict[str, float]]] = {}
     for path in args.runs:
@@ -102,8 +99,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     header = f"Diagnostics at each evaluation. Command: `python -m benchmarks.diagnose {command}`."
     args.out.mkdir(parents=True, exist_ok=True)
     table = markdown(runs, header)
-    (args.out / "diagnose.md").write_text(table)
-    (args.out / "diagnose.json").write_text(json.dumps({"command": command, "runs": runs}, indent=1))
+    write_text(args.out / "diagnose.md", table)
+    write_json(args.out / "diagnose.json", {"command": command, "runs": runs})
     plot(runs, args.out / "diagnose.png")
     print(table)
     print(f"wrote {args.out / 'diagnose.json'}, {args.out / 'diagnose.md'}, {args.out / 'diagnose.png'}")

@@ -2,7 +2,7 @@
 Exploration benchmark: EPR with and without the elliptical bonus (UCB, eq. 19) on MountainCarContinuous-v0.
 
 Every run is evaluated with the shared protocol (:class:`benchmarks.protocol.EvalProtocol`: deterministic, every
-``--eval-every`` steps over ``--eval-episodes`` episodes; the run is trained in chunks of ``--eval-every`` steps).
+``--eval-freq`` steps over ``--eval-episodes`` episodes; the run is trained in chunks of ``--eval-freq`` steps).
 Prints a table, writes ``benchmarks/results/exploration.json`` (:class:`benchmarks.protocol.RunResult` records,
 after every run, so a partial grid is kept) and ``benchmarks/results/exploration.png`` (learning curves, IQM over
 seeds with 95% CIs).
@@ -10,7 +10,6 @@ seeds with 95% CIs).
     python -m benchmarks.exploration --steps 50000 --seeds 0 1 2
 """
 
-import argparse
 import pathlib
 import time
 from typing import Any
@@ -20,7 +19,15 @@ import numpy as np
 import torch as th
 
 import sb3_epr  # noqa: F401  (registers the DMC ids)
-from benchmarks.protocol import EvalProtocol, RunResult, group_runs, plot_curves, save_results, seed_statistics
+from benchmarks.protocol import (
+    EvalProtocol,
+    RunResult,
+    arguments,
+    group_runs,
+    plot_curves,
+    save_results,
+    seed_statistics,
+)
 from sb3_epr import EPR
 
 RESULTS = pathlib.Path(__file__).parent / "results"
@@ -47,15 +54,15 @@ def make_env(env_id: str) -> gym.Env:
     return env
 
 
-def run(env_id: str, seed: int, bonus_coef: float, steps: int, eval_every: int, eval_episodes: int) -> RunResult:
+def run(env_id: str, seed: int, bonus_coef: float, steps: int, eval_freq: int, eval_episodes: int) -> RunResult:
     """
-    One run: EPR trained in chunks of ``eval_every`` steps, each followed by one evaluation of the shared protocol.
+    One run: EPR trained in chunks of ``eval_freq`` steps, each followed by one evaluation of the shared protocol.
 
     :param env_id: the env
     :param seed: seed of the algorithm (the eval env is reset once with ``1000 + seed``)
     :param bonus_coef: beta (0: no bonus)
     :param steps: env steps
-    :param eval_every: steps between two evaluations
+    :param eval_freq: steps between two evaluations
     :param eval_episodes: episodes per evaluation
     :return: the run; ``extra`` holds each evaluation's std and the best training return so far
     """
@@ -70,7 +77,7 @@ def run(env_id: str, seed: int, bonus_coef: float, steps: int, eval_every: int, 
         print(f"  {env_id} seed={seed} beta={bonus_coef} steps={done} eval={mean:.1f}", flush=True)
 
     start = time.perf_counter()
-    timesteps, means, stds = EvalProtocol(eval_every, eval_episodes).learn_and_evaluate(
+    timesteps, means, stds = EvalProtocol(eval_freq, eval_episodes).learn_and_evaluate(
         lambda n: model.learn(n, reset_num_timesteps=False), model, eval_env, steps, on_eval
     )
     return RunResult(
@@ -80,7 +87,7 @@ def run(env_id: str, seed: int, bonus_coef: float, steps: int, eval_every: int, 
         timesteps=timesteps,
         mean_returns=means,
         wall_s=time.perf_counter() - start,
-        config={"bonus_coef": bonus_coef, "steps": steps, "eval_every": eval_every, "eval_episodes": eval_episodes},
+        config={"bonus_coef": bonus_coef, "steps": steps, "eval_freq": eval_freq, "eval_episodes": eval_episodes},
         extra={"eval_std": stds, "best_train_return": best_train},
     )
 
@@ -117,15 +124,10 @@ def summarize(runs: dict[str, RunResult], goal: float) -> list[dict[str, Any]]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = arguments(__doc__, steps=50_000, seeds=[0, 1, 2], eval_freq=5000, eval_episodes=3, out=RESULTS / "exploration")
     parser.add_argument("--env", default="MountainCarContinuous-v0")
-    parser.add_argument("--steps", type=int, default=50_000)
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--bonus-coef", type=float, default=5.0)
-    parser.add_argument("--eval-every", type=int, default=5000)
-    parser.add_argument("--eval-episodes", type=int, default=3)
     parser.add_argument("--goal", type=float, default=90.0)
-    parser.add_argument("--out", default=str(RESULTS / "exploration"))
     parser.add_argument("--only-beta", type=float, default=None, help="run one setting only (e.g. to split the grid)")
     parser.add_argument("--train-freq", type=int, default=CONFIG["train_freq"])
     args = parser.parse_args()
@@ -136,7 +138,7 @@ def main() -> None:
     config = {**CONFIG, "env": args.env, "steps": args.steps, "goal": args.goal}
     for seed in args.seeds:
         for beta in (args.bonus_coef, 0.0) if args.only_beta is None else (args.only_beta,):
-            runs[f"{setting(beta)}@{seed}"] = run(args.env, seed, beta, args.steps, args.eval_every, args.eval_episodes)
+            runs[f"{setting(beta)}@{seed}"] = run(args.env, seed, beta, args.steps, args.eval_freq, args.eval_episodes)
             save_results(out.with_suffix(".json"), runs, summarize(runs, args.goal), config=config)
 
     print(f"\n{'setting':<14}{'seed':>5}{'final eval':>12}{'best eval':>11}{'reached goal':>14}{'minutes':>9}")

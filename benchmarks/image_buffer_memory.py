@@ -46,6 +46,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
+from benchmarks.protocol import arguments, write_json
 from sb3_epr import EPR
 from sb3_epr.common.buffers import HistoryReplayBuffer
 
@@ -213,7 +214,7 @@ def render_part(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = arguments(__doc__, out=RESULTS / "image_buffer_memory.json")
     parser.add_argument("--part", choices=["all", "memory", "render"], default="all")
     parser.add_argument("--size", type=int, default=100_000, help="buffer size (steps)")
     parser.add_argument("--image", type=int, default=84, help="image side (frames are 3 x image x image uint8)")
@@ -221,7 +222,6 @@ def main() -> None:
     parser.add_argument("--render-warmup", type=int, default=100, help="random warm-up steps of the render run")
     parser.add_argument("--render-train", type=int, default=100, help="training steps (updates) of the render run")
     parser.add_argument("--render-batch-size", type=int, default=32)
-    parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "image_buffer_memory.json")
     args = parser.parse_args()
     th.set_num_threads(1)
     results: dict[str, Any] = json.loads(args.out.read_text()) if args.out.exists() else {}
@@ -230,7 +230,7 @@ def main() -> None:
     if args.part in ("all", "render"):
         results["render_fraction"] = render_part(args)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1))
+    write_json(args.out, results)
     print(f"wrote {args.out}")
 
 

@@ -9,7 +9,7 @@ Offline benchmark: EPR with the LCB (bonus subtracted) against EPR without pessi
    ``--eval-episodes`` episodes (the env is only stepped for that, never for training).
 
 Every run is evaluated with the shared protocol (:class:`benchmarks.protocol.EvalProtocol`: deterministic, every
-``--eval-every`` gradient steps over ``--eval-episodes`` episodes). Prints a table, writes
+``--eval-freq`` gradient steps over ``--eval-episodes`` episodes). Prints a table, writes
 ``benchmarks/results/offline.json`` (:class:`benchmarks.protocol.RunResult` records, ``unit="gradient steps"``,
 after every run) and ``offline.png`` (IQM over seeds, 95% CIs).
 
@@ -29,7 +29,15 @@ import torch as th
 from stable_baselines3 import SAC
 from torch.nn import functional as F
 
-from benchmarks.protocol import EvalProtocol, RunResult, group_runs, plot_curves, save_results, seed_statistics
+from benchmarks.protocol import (
+    EvalProtocol,
+    RunResult,
+    arguments,
+    group_runs,
+    plot_curves,
+    save_results,
+    seed_statistics,
+)
 from sb3_epr import EPR
 
 RESULTS = pathlib.Path(__file__).parent / "results"
@@ -116,7 +124,7 @@ def behaviour_cloning_run(dataset: object, seed: int, args: argparse.Namespace) 
     """
     eval_env = gym.make(ENV_ID)
     eval_env.reset(seed=2000 + seed)
-    mean, std = EvalProtocol(args.eval_every, args.eval_episodes).evaluate(BehaviourCloning(dataset, seed), eval_env)
+    mean, std = EvalProtocol(args.eval_freq, args.eval_episodes).evaluate(BehaviourCloning(dataset, seed), eval_env)
     print(f"  behaviour cloning seed={seed} eval={mean:.1f}", flush=True)
     return dict(seed=seed, final_eval=float(mean), eval_std=float(std))
 
@@ -132,7 +140,7 @@ def setting(beta: float) -> str:
 
 def offline_run(dataset: object, beta: float, seed: int, args: argparse.Namespace) -> RunResult:
     """
-    EPR trained offline, evaluated with the shared protocol every ``--eval-every`` gradient steps.
+    EPR trained offline, evaluated with the shared protocol every ``--eval-freq`` gradient steps.
 
     :param dataset: the Minari dataset
     :param beta: the LCB's beta (0: no pessimism)
@@ -152,10 +160,10 @@ def offline_run(dataset: object, beta: float, seed: int, args: argparse.Namespac
         print(f"  beta={beta:g} seed={seed} updates={done} eval={mean:.1f}", flush=True)
 
     start = time.perf_counter()
-    timesteps, means, stds = EvalProtocol(args.eval_every, args.eval_episodes).learn_and_evaluate(
+    timesteps, means, stds = EvalProtocol(args.eval_freq, args.eval_episodes).learn_and_evaluate(
         learn, model, eval_env, args.gradient_steps, on_eval
     )
-    keys = ("gradient_steps", "eval_every", "eval_episodes", "ridge", "refresh_interval")
+    keys = ("gradient_steps", "eval_freq", "eval_episodes", "ridge", "refresh_interval")
     config = {key: getattr(args, key) for key in keys}
     return RunResult(algo=setting(beta), env=ENV_ID, seed=seed, timesteps=timesteps, mean_returns=means,
                      wall_s=time.perf_counter() - start, config={"beta": beta, **config}, unit="gradient steps",
@@ -195,7 +203,7 @@ def summarize(runs: dict[str, RunResult], behaviour: dict, cloning: list[dict]) 
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = arguments(__doc__, seeds=[0, 1, 2], eval_freq=2_500, eval_episodes=10, out=RESULTS / "offline")
     parser.add_argument("--behaviour-steps", type=int, default=4000)
     parser.add_argument("--episodes", type=int, default=50, help="episodes of 200 steps in the dataset")
     parser.add_argument("--behaviour-noise", type=float, default=None,
@@ -205,11 +213,7 @@ def main() -> None:
     parser.add_argument("--betas", type=float, nargs="+", default=[0.0, 1.0, 5.0])
     parser.add_argument("--ridge", type=float, default=0.01, help="lambda_b of Sigma")
     parser.add_argument("--refresh-interval", type=int, default=500, help="K of the Sigma rebuild")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--gradient-steps", type=int, default=10_000)
-    parser.add_argument("--eval-every", type=int, default=2_500)
-    parser.add_argument("--eval-episodes", type=int, default=10)
-    parser.add_argument("--out", default=str(RESULTS / "offline"))
     args = parser.parse_args()
     th.set_num_threads(1)
     out = pathlib.Path(args.out)

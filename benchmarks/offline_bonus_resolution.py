@@ -17,8 +17,6 @@ beta can make the LCB's actor act like the data. Prints a table and writes
     python -m benchmarks.offline_bonus_resolution --paper-sizes --betas 50 --out benchmarks/results/...
 """
 
-import argparse
-import json
 import os
 import pathlib
 import tempfile
@@ -29,7 +27,7 @@ import numpy as np
 import torch as th
 
 from benchmarks.offline import ENV_ID, behaviour_dataset  # the same dataset builder as the offline benchmark
-from benchmarks.protocol import evaluate
+from benchmarks.protocol import arguments, evaluate, write_json
 from benchmarks.speed import PAPER_EPR  # the paper's network sizes
 from sb3_epr import EPR
 from sb3_epr.common.bonus import OptimismBonusCallback
@@ -73,7 +71,7 @@ def resolution(model: EPR, beta: float, states: int, grid_size: int) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = arguments(__doc__, eval_episodes=10, out=RESULTS / "offline_bonus_resolution.json")
     parser.add_argument("--behaviour-steps", type=int, default=10_000)
     parser.add_argument("--behaviour-noise", type=float, default=0.1)
     parser.add_argument("--episodes", type=int, default=20)
@@ -81,10 +79,8 @@ def main() -> None:
     parser.add_argument("--gradient-steps", type=int, default=3000)
     parser.add_argument("--states", type=int, default=300)
     parser.add_argument("--grid", type=int, default=81)
-    parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--paper-sizes", action="store_true", help="f, g 1024 x 3, d = 256, n = 1024 (slow on a CPU)")
-    parser.add_argument("--out", default=str(RESULTS / "offline_bonus_resolution.json"))
     args = parser.parse_args()
     th.set_num_threads(1)
     os.environ.setdefault("MINARI_DATASETS_PATH", tempfile.mkdtemp(prefix="sb3_epr_minari_"))
@@ -107,7 +103,7 @@ def main() -> None:
         print(f"  beta={beta:g} eval={mean:.1f}", flush=True)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(dict(args=vars(args), behaviour_return=float(np.mean(returns)), rows=rows), indent=1))
+    write_json(out, dict(args=vars(args), behaviour_return=float(np.mean(returns)), rows=rows))
     print("\nmean |action - data action| over dataset states (actor's units, actions in [-1, 1])")
     header = ("beta", "eval", "least b", "max Q", "max Q^", "actor", "|a_data|", "b spread", "b(data)", "Q spread")
     print("".join(f"{name:>10}" for name in header))

@@ -12,8 +12,6 @@ also the same data. Prints a table and writes ``benchmarks/results/offline_load.
     python -m benchmarks.offline_load --transitions 100000 --out /tmp/offline_load.json   # a quick look
 """
 
-import argparse
-import json
 import pathlib
 import platform
 import time
@@ -23,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
-from benchmarks.protocol import print_table
+from benchmarks.protocol import arguments, print_table, write_json
 from sb3_epr import EPR
 from sb3_epr.common.buffers import HistoryReplayBuffer
 from sb3_epr.epr.offline import read_dataset
@@ -72,11 +70,10 @@ def same_windows(a: HistoryReplayBuffer, b: HistoryReplayBuffer, n_checked: int 
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = arguments(__doc__, out=RESULTS / "offline_load.json")
     parser.add_argument("--transitions", type=int, default=1_000_000)
     parser.add_argument("--history-length", type=int, default=4)
     parser.add_argument("--envs", nargs="+", default=list(SHAPES))
-    parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "offline_load.json")
     args = parser.parse_args()
     th.set_num_threads(1)
     rows = []
@@ -107,7 +104,7 @@ def main() -> None:
     print_table(shown, ["env", "transitions", "before_s", "after_s", "speedup", "same_windows"], "offline dataset load")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     machine = dict(processor=platform.processor(), machine=platform.machine(), node=platform.node())
-    args.out.write_text(json.dumps(dict(args={**vars(args), "out": str(args.out)}, machine=machine, rows=rows), indent=1))
+    write_json(args.out, dict(args=vars(args), machine=machine, rows=rows))
     print(f"wrote {args.out}")
 
 

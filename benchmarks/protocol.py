@@ -1,9 +1,9 @@
 """
 What every benchmark shares: one evaluation protocol, one result schema, the statistics and one curve plot.
 
-- :class:`EvalProtocol`: deterministic evaluation every ``eval_freq`` steps over ``eval_episodes`` episodes (SB3's
-  ``EvalCallback`` while learning, :func:`evaluate` where a script steps by hand, e.g. offline); a run's score is
-  its mean return over the last ``final_evals`` = 4 evaluations, as in the paper.
+- :class:`EvalProtocol`: deterministic evaluation every ``eval_freq`` steps over ``eval_episodes`` episodes (rl-zoo3's
+  ``EvalCallback`` in ``benchmarks.compare``, :func:`evaluate` where a script steps by hand, e.g. offline); a run's
+  score is its mean return over the last ``final_evals`` = 4 evaluations, as in the paper.
 - :class:`RunResult`: one run (algorithm, env, seed, evaluation curve, wall time, config) and its JSON form,
   ``{"algo", "env", "seed", "timesteps", "mean_returns", "wall_s", "config", "unit", "extra"}``. Result files are
   ``{"summary": ..., "runs": {key: RunResult}}``; :func:`load_results` / :func:`save_results` read and write them.
@@ -11,10 +11,14 @@ What every benchmark shares: one evaluation protocol, one result schema, the sta
   95% stratified bootstrap CIs), vectorised.
 - :func:`plot_curves`: the learning-curve figure of every script, drawn with rliable's
   ``plot_sample_efficiency_curve`` (IQM over seeds and its 95% bootstrap CI).
+- :func:`write_text` / :func:`write_json`: the one way results are written (whole, then renamed into place);
+  :func:`arguments`: the one argument parser, each shared option under one name.
 """
 
+import argparse
 import dataclasses
 import json
+import os
 import pathlib
 import tempfile
 from collections.abc import Callable, Iterable
@@ -40,20 +44,6 @@ class EvalProtocol:
     eval_freq: int
     eval_episodes: int
     final_evals: int = FINAL_EVALS
-
-    def callback(self, eval_env: Any, **kwargs: Any) -> Any:
-        """SB3's ``EvalCallback`` with this protocol (deterministic, silent, logs to a temporary folder)."""
-        from stable_baselines3.common.callbacks import EvalCallback
-
-        return EvalCallback(
-            eval_env,
-            eval_freq=self.eval_freq,
-            n_eval_episodes=self.eval_episodes,
-            deterministic=True,
-            verbose=0,
-            log_path=tempfile.mkdtemp(),
-            **kwargs,
-        )
 
     def evaluate(self, model: Any, env: Any) -> tuple[float, float]:
         """
@@ -149,18 +139,6 @@ class RunResult:
         """
         return final_score(self.mean_returns, final_evals)
 
-    @classmethod
-    def from_callback(cls, callback: Any, **kwargs: Any) -> "RunResult":
-        """
-        The curve an ``EvalCallback`` recorded.
-
-        :param callback: SB3's ``EvalCallback`` after training
-        :param kwargs: the other fields of :class:`RunResult`
-        """
-        returns = np.asarray(callback.evaluations_results).mean(axis=1)
-        timesteps = [int(t) for t in callback.evaluations_timesteps]
-        return cls(timesteps=timesteps, mean_returns=[float(r) for r in returns], **kwargs)
-
     def to_json(self) -> dict[str, Any]:
         """The JSON form (a dict of the fields)."""
         return dataclasses.asdict(self)
@@ -171,23 +149,13 @@ class RunResult:
         The run of a JSON record written by :meth:`to_json`.
 
         :param record: the record
-        :raises ValueError: if it has keys that are not fields (an older schema: see ``benchmarks.convert_results``)
+        :raises ValueError: if it has keys that are not fields
         """
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(record) - names
         if unknown:
             raise ValueError(f"Not a RunResult record: unknown keys {sorted(unknown)} (expected {sorted(names)})")
         return cls(**record)
-
-
-def is_run_record(record: Any) -> bool:
-    """
-    Whether ``record`` is the JSON form of a :class:`RunResult`.
-
-    :param record: anything read from JSON
-    """
-    names = {f.name for f in dataclasses.fields(RunResult)}
-    return isinstance(record, dict) and set(record) == names
 
 
 def final_score(mean_returns: list[float] | np.ndarray, final_evals: int = FINAL_EVALS) -> float:
@@ -204,24 +172,13 @@ def load_results(path: pathlib.Path) -> tuple[dict[str, RunResult], Any]:
     """
     The runs and the summary of a result file (empty when the file does not exist).
 
-    :param path: a result file in this schema (``python -m benchmarks.convert_results`` converts older ones)
+    :param path: a result file (:func:`save_results`)
     :return: run key -> run, and the file's summary (None if it has none)
     """
     if not path.exists():
         return {}, None
     data = json.loads(path.read_text())
     return {key: RunResult.from_json(record) for key, record in data["runs"].items()}, data.get("summary")
-
-
-def load_header(path: pathlib.Path) -> dict[str, Any]:
-    """
-    The other keys of a result file (the script's settings...), empty when the file does not exist.
-
-    :param path: a result file
-    """
-    if not path.exists():
-        return {}
-    return {key: value for key, value in json.loads(path.read_text()).items() if key not in ("summary", "runs")}
 
 
 def save_results(path: pathlib.Path, runs: dict[str, RunResult], summary: Any, **header: Any) -> None:
@@ -233,11 +190,73 @@ def save_results(path: pathlib.Path, runs: dict[str, RunResult], summary: Any, *
     :param summary: the script's summary of the runs
     :param header: other top-level keys
     """
+    write_json(path, {**header, "summary": summary, "runs": {key: run.to_json() for key, run in runs.items()}})
+
+
+def write_text(path: pathlib.Path, text: str) -> pathlib.Path:
+    """
+    Write ``text`` to ``path`` atomically: into a temporary file of the same folder, flushed to disk, then renamed
+    over ``path`` (a reader, or a run killed mid-write, sees the old file or the new one, never half of one).
+
+    :param path: the file (its folder is created)
+    :param text: the content
+    :return: ``path``
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = {**header, "summary": summary, "runs": {key: run.to_json() for key, run in runs.items()}}
-    temporary = path.with_suffix(path.suffix + ".tmp")
-    temporary.write_text(json.dumps(data, indent=1, default=str))
-    temporary.replace(path)
+    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(descriptor, "w") as file:
+            file.write(text)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        pathlib.Path(temporary).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_json(path: pathlib.Path, data: Any) -> pathlib.Path:
+    """
+    :func:`write_text` of ``data`` as JSON (indented; what JSON cannot hold, a path say, as its ``str``).
+
+    :param path: the JSON file
+    :param data: the content
+    """
+    return write_text(path, json.dumps(data, indent=1, default=str) + "\n")
+
+
+# The options that several scripts take, each under one name (and one meaning): name -> argparse keywords.
+OPTIONS: dict[str, dict[str, Any]] = {
+    "seeds": dict(nargs="+", type=int, help="seeds"),
+    "steps": dict(type=int, help="env steps per run"),
+    "eval_freq": dict(type=int, help="evaluate every N steps (env steps; gradient steps offline)"),
+    "eval_episodes": dict(type=int, help="deterministic episodes per evaluation"),
+    "final_evals": dict(type=int, help="a run's score averages its last evaluations"),
+    "threads": dict(type=int, help="torch threads"),
+    "device": dict(help="torch device (auto: cuda if available)"),
+    "reps": dict(type=int, help="bootstrap replications"),
+    "out": dict(type=pathlib.Path, help="where the results are written"),
+    "docs_page": dict(type=pathlib.Path, help="copy the table into this page, between the block's markers"),
+    "docs_block": dict(help="the block of --docs-page: <!-- NAME:start --> ... <!-- NAME:end -->"),
+}
+
+
+def arguments(description: str | None, required: tuple[str, ...] = (), **defaults: Any) -> argparse.ArgumentParser:
+    """
+    The argument parser of a benchmark script, with the shared options it names (:data:`OPTIONS`).
+
+    :param description: the script's docstring (shown by ``--help``)
+    :param required: shared options that the script requires (no default)
+    :param defaults: option name (``eval_freq`` for ``--eval-freq``) -> its default in this script
+    :return: the parser; the script adds its own options to it
+    """
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for name in required:
+        parser.add_argument("--" + name.replace("_", "-"), required=True, **OPTIONS[name])
+    for name, default in defaults.items():
+        parser.add_argument("--" + name.replace("_", "-"), default=default, **OPTIONS[name])
+    return parser
 
 
 def group_runs(runs: Iterable[RunResult]) -> dict[str, list[RunResult]]:

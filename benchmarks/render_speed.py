@@ -14,9 +14,8 @@ Usage::
     MUJOCO_GL=egl python -m benchmarks.render_speed [--steps 300] [--size 84] [--output benchmarks/results/render_speed.json]
 """
 
-import argparse
-import json
 import os
+import pathlib
 import platform
 import time
 from collections.abc import Callable
@@ -26,6 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
 
+from benchmarks.protocol import arguments, write_json
 from sb3_epr.wrappers import register_envs
 
 
@@ -103,10 +103,8 @@ def run(n_steps: int, size: int) -> list[dict[str, Any]]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=300, help="Steps/frames per measurement")
+    parser = arguments(__doc__, steps=300, out=pathlib.Path(__file__).parent / "results" / "render_speed.json")
     parser.add_argument("--size", type=int, default=84, help="Image width and height")
-    parser.add_argument("--output", type=str, default=os.path.join(os.path.dirname(__file__), "results", "render_speed.json"))
     args = parser.parse_args()
 
     results = run(args.steps, args.size)
@@ -120,15 +118,13 @@ def main() -> None:
             f"{res['step_fps_state']:>17.1f} "
             f"{res['step_fps_pixels']:>18.1f} {res['render_fraction']:>12.1%}"
         )
-    os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
     payload = {
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count()},
         "mujoco_gl": os.environ.get("MUJOCO_GL"),
         "results": results,
     }
-    with open(args.output, "w") as file:
-        json.dump(payload, file, indent=2)
-    print(f"Saved to {args.output}")
+    write_json(args.out, payload)
+    print(f"Saved to {args.out}")
 
 
 if __name__ == "__main__":

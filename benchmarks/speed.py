@@ -26,7 +26,6 @@ networks compiled (``nn.Module.compile``; SB3's train() is not written to be cap
 """
 
 import argparse
-import json
 import pathlib
 import statistics
 import sys
@@ -42,6 +41,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
+from benchmarks.protocol import arguments, write_json
 from benchmarks.image_buffer_memory import array_bytes  # the buffer's numpy bytes, counted in one place
 from sb3_epr import EPR
 from sb3_epr.common.buffers import HistoryReplayBuffer
@@ -317,20 +317,17 @@ def compile_main(args: argparse.Namespace) -> None:
         print({k: round(v, 3) for k, v in loop.items() if k.startswith("epr_compiled_over") and not k.endswith("rounds")})
     result["load_average_at_end"] = os.getloadavg()
     args.compile_out.parent.mkdir(parents=True, exist_ok=True)
-    args.compile_out.write_text(json.dumps(result, indent=1))
+    write_json(args.compile_out, result)
     print(f"\nwrote {args.compile_out}")
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is robust on a shared machine)")
+    parser = arguments(__doc__, device="cpu", threads=1, out=RESULTS / "speed.json")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--updates", type=int, default=100, help="updates per round at equal widths")
     parser.add_argument("--paper-updates", type=int, default=5, help="updates per timing at the paper's sizes")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-paper", action="store_true")
-    parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "speed.json")
     parser.add_argument("--compile", action="store_true", help="only the compile_update measurements")
     parser.add_argument("--skip-loop", action="store_true", help="with --compile: no whole-loop measurement")
     parser.add_argument("--skip-sac-compiled", action="store_true", help="with --compile: no SAC with compiled networks")
@@ -376,7 +373,7 @@ def main() -> None:
             f"{row['ratio_L8']:10.3f}"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    write_json(args.out, result)
     print(f"\nwrote {args.out}")
 
 

@@ -21,7 +21,7 @@ def test_grid_skips_mdp_envs_for_pomdp_only_algos():
     runs = compare.grid(list(compare.ALGOS), ["Pendulum-v1", "PendulumNoVel-v1", "DMC-walker-run-pomdp-v0"], [0, 1])
     assert ("sac_history", "Pendulum-v1", 0) not in runs and ("recurrent_ppo", "Pendulum-v1", 1) not in runs
     assert ("recurrent_ppo", "PendulumNoVel-v1", 1) in runs and ("sac_history", "DMC-walker-run-pomdp-v0", 0) in runs
-    assert len(runs) == 2 * (4 + 9 + 9)
+    assert len(runs) == 2 * (7 + 13 + 13)
     # every algorithm's config is a real file, and every run's arguments name it with the same eval protocol
     spec = dict(algo="tqc", env="Pendulum-v1", seed=3, steps=10, eval_freq=5, eval_episodes=2, epr_config="x.yml")
     arguments = compare.zoo_arguments({**spec, "threads": 1, "device": "cpu"}, "logs")
@@ -95,7 +95,7 @@ def test_two_run_grid_on_local_ray(tmp_path):
         sys.executable, "-m", "benchmarks.compare", "--algos", "epr", "sac", "--envs", "Pendulum-v1",
         "--seeds", "0", "--steps", "200", "--eval-freq", "100", "--eval-episodes", "1", "--final-evals", "1",
         "--params", "learning_starts:50", "batch_size:32", "--num-cpus", "2", "--reps", "100", "--out", str(out),
-        "--readme", str(readme),
+        "--docs-page", str(readme),
     ]  # fmt: skip
     env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}  # a local instance
     env["OMP_NUM_THREADS"] = "1"
@@ -148,3 +148,17 @@ def test_two_run_grid_on_local_ray(tmp_path):
     partial_table = (out / "compare.md").read_text()
     assert "Unfinished grid: 2 of its 4 runs are stored" in partial_table
     assert "| EPR | — |" in partial_table and "| SAC | — |" in partial_table  # no cell has both seeds
+
+
+def test_named_configuration_and_its_overrides():
+    """--config NAME sets the grid's settings; options given with it win; an algorithm's own params come first."""
+    args = compare.parse_args(["--config", "pomdp_learning", "--seeds", "0"])
+    assert args.seeds == [0] and args.envs == ["HopperNoVel-v5"] and args.params == ["learning_starts:5000"]
+    assert args.out == compare.RESULTS / "pomdp_learning"
+    assert compare.parse_args([]).envs == ["Pendulum-v1", "PendulumNoVel-v1"]  # no configuration: the defaults
+    params = ["critic_trains_encoder:False", "batch_size:8"]
+    spec = dict(algo="epr_detached", env="Pendulum-v1", seed=0, steps=10, eval_freq=5, eval_episodes=1,
+                epr_config="e.yml", params=params, threads=1, device="cpu")  # fmt: skip
+    arguments = compare.zoo_arguments(spec, "logs")
+    assert arguments[arguments.index("--conf-file") + 1] == "e.yml"  # EPR's ablations follow --epr-config
+    assert arguments[-3:] == ["-params", "critic_trains_encoder:False", "batch_size:8"]
