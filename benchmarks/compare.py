@@ -55,11 +55,13 @@ from benchmarks.protocol import (
     RunResult,
     env_steps_per_second,
     final_score,
-    improvement_probability,
     arguments,
+    improvement_intervals,
     interval_estimates,
+    interval_text,
     iqm,
     iqm_intervals,
+    markdown_table,
     plot_curves,
     write_json,
     write_text,
@@ -296,7 +298,6 @@ def run_grid(
     specs: list[dict[str, Any]],
     out: pathlib.Path,
     args: argparse.Namespace,
-    timings: dict[str, float] | None = None,
     run_missing: bool = True,
 ) -> dict[str, RunResult]:
     """
@@ -305,8 +306,6 @@ def run_grid(
     :param specs: the runs of the grid
     :param out: the results folder (``out/runs/*.json``)
     :param args: the command-line arguments (Ray address, CPUs, GPUs per run)
-    :param timings: if given, receives ``ray_init_s``, ``runs_s`` (first submission to last result) and
-        ``ray_shutdown_s``
     :param run_missing: False: run nothing, return the stored runs only (``--stored-only``)
     :return: run key -> result
     """
@@ -347,12 +346,8 @@ def run_grid(
             }
     else:
         init_kwargs.update(num_cpus=args.num_cpus, num_gpus=args.num_gpus)
-    timings = {} if timings is None else timings
-    start = time.perf_counter()
     ray.init(**init_kwargs)
-    timings["ray_init_s"] = time.perf_counter() - start
     try:
-        start = time.perf_counter()
         task = ray.remote(run_one).options(num_cpus=1, num_gpus=args.gpus_per_run, max_retries=0)
         pending = {task.remote(spec): spec for spec in todo}
         while pending:
@@ -367,29 +362,9 @@ def run_grid(
             write_json(runs_dir / f"{key}.json", result.to_json())
             results[key] = result
             print(f"done {key}: final {result.mean_returns[-1]:.1f} in {result.wall_s:.0f} s", flush=True)
-        timings["runs_s"] = time.perf_counter() - start
     finally:
-        start = time.perf_counter()
         ray.shutdown()
-        timings["ray_shutdown_s"] = time.perf_counter() - start
     return results
-
-
-def probability_of_improvement(scores: dict[str, dict[str, np.ndarray]], envs: list[str], reps: int) -> dict[str, Any]:
-    """P(EPR > peer) with 95% stratified bootstrap CIs, for each peer, on the envs they share (raw scores)."""
-    if "epr" not in scores:
-        return {}
-    pairs = {}
-    for algo, cells in scores.items():
-        shared = [e for e in envs if e in cells and e in scores["epr"]]
-        if algo == "epr" or not shared:
-            continue
-        pair = f"{ALGOS['epr'].label},{ALGOS[algo].label}"
-        pairs[pair] = (np.stack([scores["epr"][e] for e in shared], 1), np.stack([cells[e] for e in shared], 1))
-    if not pairs:
-        return {}
-    point, interval = interval_estimates(pairs, improvement_probability, reps)
-    return {pair: {"value": float(point[pair]), "ci": [float(v) for v in interval[pair][:, 0]]} for pair in pairs}
 
 
 def summarize(
@@ -445,7 +420,9 @@ def summarize(
             }
             aggregate_summary[label]["n_envs"] = int(matrix.shape[1])
 
-    poi = probability_of_improvement(scores, envs, reps)
+    labelled = {ALGOS[algo].label: cells for algo, cells in scores.items()}
+    poi = {} if "epr" not in scores else improvement_intervals(labelled, ALGOS["epr"].label, envs, reps)
+    poi = {f"{ALGOS['epr'].label},{label}": value for label, value in poi.items()}
 
     # Cost: env steps per second of wall time (evaluations included) over all of an algorithm's runs
     steps_per_second = {}
@@ -466,22 +443,20 @@ def summarize(
 
 def markdown(summary: dict[str, Any], envs: list[str], labels: list[str], header: str) -> str:
     """The results table in Markdown."""
-    lines = [header, "", "| algorithm | " + " | ".join(envs) + " | aggregate IQM (normalised) | P(EPR > algo) | env steps/s |"]
-    lines.append("|---" * (len(envs) + 4) + "|")
+    rows = []
     for label in labels:
-        cells = []
-        for env_id in envs:
-            cell = summary["per_env"].get(env_id, {}).get(label)
-            cells.append("—" if cell is None else f"{cell['iqm']:.1f} [{cell['ci'][0]:.1f}, {cell['ci'][1]:.1f}]")
         agg = summary["aggregate"].get(label)
-        agg_text = "—" if agg is None else f"{agg['iqm']['value']:.2f} [{agg['iqm']['ci'][0]:.2f}, {agg['iqm']['ci'][1]:.2f}]"
-        agg_text += "" if agg is None else f" ({agg['n_envs']} env{'s' if agg['n_envs'] > 1 else ''})"
-        poi = summary["probability_of_improvement"].get(f"EPR,{label}")
-        poi_text = "—" if poi is None else f"{poi['value']:.2f} [{poi['ci'][0]:.2f}, {poi['ci'][1]:.2f}]"
+        n_envs = "" if agg is None else f" ({agg['n_envs']} env{'s' if agg['n_envs'] > 1 else ''})"
         speed = summary.get("steps_per_second", {}).get(label)
-        speed_text = "—" if speed is None else f"{speed:.1f}"
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {agg_text} | {poi_text} | {speed_text} |")
-    return "\n".join(lines) + "\n"
+        rows.append([
+            label,
+            *(interval_text(summary["per_env"].get(env_id, {}).get(label)) for env_id in envs),
+            interval_text(None if agg is None else agg["iqm"], 2) + n_envs,
+            interval_text(summary["probability_of_improvement"].get(f"EPR,{label}"), 2),
+            "—" if speed is None else f"{speed:.1f}",
+        ])  # fmt: skip
+    columns = ["algorithm", *envs, "aggregate IQM (normalised)", "P(EPR > algo)", "env steps/s"]
+    return markdown_table(header, columns, rows)
 
 
 def plot(
@@ -624,14 +599,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         {**base, "algo": a, "env": e, "seed": s, "params": [*ALGOS[a].params, *args.params]}
         for a, e, s in grid(args.algos, args.envs, args.seeds)
     ]
-    timings: dict[str, float] = {}
-    results = run_grid(specs, out, args, timings, run_missing=not args.stored_only)
+    results = run_grid(specs, out, args, run_missing=not args.stored_only)
     grid_wall = time.perf_counter() - start
     results = {k: v for k, v in results.items() if k in {run_key(s["algo"], s["env"], s["seed"]) for s in specs}}
 
-    summary_start = time.perf_counter()
     summary = summarize(results, args.algos, args.envs, args.seeds, args.final_evals, args.reps)
-    timings["summary_s"] = time.perf_counter() - summary_start
     labels = [ALGOS[a].label for a in args.algos]
     command = shlex.join(argv if argv is not None else sys.argv[1:])  # quoted: it pastes back into a shell
     header = (
@@ -646,9 +618,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         )
     table = markdown(summary, args.envs, labels, header)
     write_text(out / "compare.md", table)
-    plot_start = time.perf_counter()
     paths = plot(results, summary, args.algos, args.envs, args.seeds, out, args.reps)
-    timings["plots_s"] = time.perf_counter() - plot_start
     total_wall = time.perf_counter() - start
     report = {
         "config": {k: v for k, v in vars(args).items() if k not in ("out", "docs_page", "docs_block", "stored_only")},
@@ -658,7 +628,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "grid": grid_wall,
             "total": total_wall,
             "runs_sum": float(sum(r.wall_s for r in results.values())),
-            **timings,
         },
     }
     write_json(out / "compare.json", report)

@@ -32,9 +32,10 @@ from benchmarks.protocol import (
     arguments,
     env_steps_per_second,
     final_score,
-    improvement_probability,
-    interval_estimates,
+    improvement_intervals,
+    interval_text,
     iqm_intervals,
+    markdown_table,
     write_json,
     write_text,
 )
@@ -116,25 +117,18 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
         }
 
     first = next(iter(rows))
-    pairs, ratios = {}, {}
-    for label, cells in scores.items():
-        shared = [e for e in envs if e in cells and e in scores[first]]
-        if label == first or not shared:
-            continue
-        pairs[label] = (np.stack([scores[first][e] for e in shared], 1), np.stack([cells[e] for e in shared], 1))
-        # a ratio of returns means something only where both are positive (None otherwise)
-        ratios[label] = {
+    probability = improvement_intervals(scores, first, envs, reps)
+    # a ratio of returns means something only where both are positive (None otherwise)
+    ratios = {
+        label: {
             e: per_env[e][first]["iqm"] / per_env[e][label]["iqm"]
             if per_env[e][first]["iqm"] > 0 and per_env[e][label]["iqm"] > 0
             else None
-            for e in shared
+            for e in envs
+            if e in scores[label] and e in scores[first]
         }
-    probability: dict[str, Any] = {}
-    if pairs:
-        point, interval = interval_estimates(pairs, improvement_probability, reps)
-        probability = {
-            label: {"value": float(point[label]), "ci": [float(v) for v in interval[label][:, 0]]} for label in pairs
-        }
+        for label in probability
+    }
 
     speeds = {label: env_steps_per_second(runs) for label, runs in rows.items()}
     steps_per_second = {label: speed for label, speed in speeds.items() if speed is not None}
@@ -153,28 +147,23 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
 def markdown(summary: dict[str, Any], header: str) -> str:
     """The table in Markdown: a row per label, a column per env, then P(first > row), the IQM ratio and the cost."""
     first, envs = summary["first"], summary["envs"]
-    lines = [
-        header,
-        "",
-        "| row | " + " | ".join(envs) + f" | seeds | P({first} > row) | {first} ÷ row (IQM) | env steps/s |",
-        "|---" * (len(envs) + 5) + "|",
-    ]
+    rows = []
     for label in summary["scores"]:
-        cells, seeds = [], set()
-        for env_id in envs:
-            cell = summary["per_env"][env_id].get(label)
-            cells.append("—" if cell is None else f"{cell['iqm']:.1f} [{cell['ci'][0]:.1f}, {cell['ci'][1]:.1f}]")
-            seeds.update(() if cell is None else cell["seeds"])
-        poi = summary["probability_of_improvement"].get(label)
-        poi_text = "—" if poi is None else f"{poi['value']:.2f} [{poi['ci'][0]:.2f}, {poi['ci'][1]:.2f}]"
+        cells = [summary["per_env"][env_id].get(label) for env_id in envs]
+        seeds = sorted({seed for cell in cells if cell is not None for seed in cell["seeds"]})
         ratio = summary["iqm_ratio"].get(label)
         ratio_text = "—" if ratio is None else "; ".join("n/a (IQM ≤ 0)" if v is None else f"{v:.2f}x" for v in ratio.values())
         speed = summary["steps_per_second"].get(label)
-        lines.append(
-            f"| {label} | " + " | ".join(cells) + f" | {', '.join(map(str, sorted(seeds)))} | {poi_text} | {ratio_text}"
-            f" | {'—' if speed is None else f'{speed:.1f}'} |"
-        )
-    return "\n".join(lines) + "\n"
+        rows.append([
+            label,
+            *map(interval_text, cells),
+            ", ".join(map(str, seeds)),
+            interval_text(summary["probability_of_improvement"].get(label), 2),
+            ratio_text,
+            "—" if speed is None else f"{speed:.1f}",
+        ])  # fmt: skip
+    columns = ["row", *envs, "seeds", f"P({first} > row)", f"{first} ÷ row (IQM)", "env steps/s"]
+    return markdown_table(header, columns, rows)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

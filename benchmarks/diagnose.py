@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.compare import load_run
-from benchmarks.protocol import RunResult, arguments, write_json, write_text
+from benchmarks.protocol import RunResult, arguments, markdown_table, write_json, write_text
 
 # the columns of the table and the panels of the figure, in the order a reader checks them
 METRICS: dict[str, str] = {
@@ -52,16 +52,11 @@ def run_rows(run: RunResult) -> list[dict[str, float]]:
 
 def markdown(runs: dict[str, list[dict[str, float]]], header: str) -> str:
     """A table per run: one row per evaluation, one column per metric."""
-    lines = [header, ""]
-    names = list(METRICS)
+    tables = [header + "\n"]
     for name, rows in runs.items():
-        lines += [f"**{name}**", "", "| steps | " + " | ".join(METRICS[n] for n in names) + " |"]
-        lines.append("|---" * (len(names) + 1) + "|")
-        for row in rows:
-            cells = [f"{row.get(n, float('nan')):.3g}" for n in names]
-            lines.append(f"| {int(row['timesteps'])} | " + " | ".join(cells) + " |")
-        lines.append("")
-    return "\n".join(lines)
+        cells = [[str(int(row["timesteps"])), *(f"{row.get(n, float('nan')):.3g}" for n in METRICS)] for row in rows]
+        tables.append(markdown_table(f"**{name}**", ["steps", *METRICS.values()], cells))
+    return "\n".join(tables)
 
 
 def plot(runs: dict[str, list[dict[str, float]]], path: pathlib.Path) -> None:

@@ -386,6 +386,55 @@ def iqm_intervals(cells: dict[str, np.ndarray], reps: int) -> dict[str, dict[str
     return {label: {"iqm": float(point[label][0]), "ci": [float(v) for v in interval[label][:, 0]]} for label in cells}
 
 
+def improvement_intervals(
+    scores: dict[str, dict[str, np.ndarray]], first: str, envs: list[str], reps: int
+) -> dict[str, dict[str, Any]]:
+    """
+    rliable's probability of improvement of ``first`` over each other label, on the envs they share, with its 95%
+    stratified bootstrap CI (:func:`interval_estimates`).
+
+    :param scores: label -> env -> the scores of the label's runs on it, one per seed
+    :param first: the label compared with the others
+    :param envs: the envs, in order
+    :param reps: bootstrap replications
+    :return: label -> ``{"value": P(first > label), "ci": [low, high]}`` (labels that share no env are left out)
+    """
+    pairs = {}
+    for label, cells in scores.items():
+        shared = [e for e in envs if e in cells and e in scores[first]]
+        if label != first and shared:
+            pairs[label] = (np.stack([scores[first][e] for e in shared], 1), np.stack([cells[e] for e in shared], 1))
+    if not pairs:
+        return {}
+    point, interval = interval_estimates(pairs, improvement_probability, reps)
+    return {label: {"value": float(point[label]), "ci": [float(v) for v in interval[label][:, 0]]} for label in pairs}
+
+
+def interval_text(estimate: dict[str, Any] | None, digits: int = 1) -> str:
+    """
+    A point estimate and its CI as a table cell, ``"-128.1 [-144.6, -107.9]"``; ``"—"`` when there is none.
+
+    :param estimate: ``{"iqm" or "value": float, "ci": [low, high]}``
+    :param digits: decimals
+    """
+    if estimate is None:
+        return "—"
+    value, (low, high) = estimate.get("iqm", estimate.get("value")), estimate["ci"]
+    return f"{value:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def markdown_table(header: str, columns: list[str], rows: list[list[str]]) -> str:
+    """
+    The one table writer: ``header``, a blank line, then a Markdown table.
+
+    :param header: the text above the table
+    :param columns: the column titles
+    :param rows: the cells of each row, as text
+    """
+    lines = [header, "", "| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows]) + "\n"
+
+
 def env_steps_per_second(runs: Iterable[RunResult]) -> float | None:
     """
     The cost of a set of runs: their env steps (``config["steps"]``) over their wall time, evaluations included.

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from benchmarks import compare
-from benchmarks.protocol import RunResult, final_score
+from benchmarks.protocol import RunResult, final_score, improvement_probability, iqm
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -63,14 +63,14 @@ def test_numpy_statistics_match_rliable():
     rng = np.random.default_rng(0)
     for runs, tasks in ((1, 1), (2, 1), (3, 1), (4, 2), (5, 3), (7, 1), (10, 4)):
         scores = rng.normal(size=(runs, tasks))
-        assert compare.iqm(scores) == pytest.approx(metrics.aggregate_iqm(scores))
+        assert iqm(scores) == pytest.approx(metrics.aggregate_iqm(scores))
         x = rng.integers(0, 3, size=(runs, tasks)).astype(float)  # ties included
         y = rng.integers(0, 3, size=(runs + 1, tasks)).astype(float)
-        assert compare.improvement_probability(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
-        assert compare.improvement_probability(x, x) == pytest.approx(0.5)
+        assert improvement_probability(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
+        assert improvement_probability(x, x) == pytest.approx(0.5)
     curves = rng.normal(size=(5, 1, 11))  # (runs, tasks, evaluations): the IQM at every evaluation in one call
     expected = [metrics.aggregate_iqm(curves[..., t]) for t in range(11)]
-    np.testing.assert_allclose(compare.iqm(curves.reshape(-1, 11), axis=0), expected)
+    np.testing.assert_allclose(iqm(curves.reshape(-1, 11), axis=0), expected)
 
 
 def test_docs_page_blocks_are_replaced_one_at_a_time(tmp_path):
