@@ -19,15 +19,8 @@ import numpy as np
 import torch as th
 
 import sb3_epr  # noqa: F401  (registers the DMC ids)
-from benchmarks.protocol import (
-    EvalProtocol,
-    RunResult,
-    arguments,
-    group_runs,
-    plot_curves,
-    save_results,
-    seed_statistics,
-)
+from benchmarks.protocol import EvalProtocol, RunResult, arguments, group_runs, plot_curves, print_table
+from benchmarks.protocol import save_results, seed_statistics
 from sb3_epr import EPR
 
 RESULTS = pathlib.Path(__file__).parent / "results"
@@ -141,10 +134,12 @@ def main() -> None:
             runs[f"{setting(beta)}@{seed}"] = run(args.env, seed, beta, args.steps, args.eval_freq, args.eval_episodes)
             save_results(out.with_suffix(".json"), runs, summarize(runs, args.goal), config=config)
 
-    print(f"\n{'setting':<14}{'seed':>5}{'final eval':>12}{'best eval':>11}{'reached goal':>14}{'minutes':>9}")
-    for r in runs.values():
-        best = max(r.mean_returns)
-        print(f"{r.algo:<14}{r.seed:>5}{r.mean_returns[-1]:>12.1f}{best:>11.1f}{best > args.goal!s:>14}{r.wall_s / 60:>9.1f}")
+    rows = [
+        {"setting": r.algo, "seed": r.seed, "final eval": r.mean_returns[-1], "best eval": max(r.mean_returns),
+         "reached goal": max(r.mean_returns) > args.goal, "minutes": r.wall_s / 60}
+        for r in runs.values()
+    ]  # fmt: skip
+    print_table(rows, list(rows[0]) if rows else [])
     for row in summarize(runs, args.goal):
         print(f"{row['setting']}: goal (eval return > {args.goal:g}) reached in {row['reached_goal']}/{row['seeds']} seeds")
     plot_curves(

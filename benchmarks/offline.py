@@ -29,15 +29,8 @@ import torch as th
 from stable_baselines3 import SAC
 from torch.nn import functional as F
 
-from benchmarks.protocol import (
-    EvalProtocol,
-    RunResult,
-    arguments,
-    group_runs,
-    plot_curves,
-    save_results,
-    seed_statistics,
-)
+from benchmarks.protocol import EvalProtocol, RunResult, arguments, evaluate, group_runs, plot_curves, print_table
+from benchmarks.protocol import save_results, seed_statistics
 from sb3_epr import EPR
 
 RESULTS = pathlib.Path(__file__).parent / "results"
@@ -124,7 +117,7 @@ def behaviour_cloning_run(dataset: object, seed: int, args: argparse.Namespace) 
     """
     eval_env = gym.make(ENV_ID)
     eval_env.reset(seed=2000 + seed)
-    mean, std = EvalProtocol(args.eval_freq, args.eval_episodes).evaluate(BehaviourCloning(dataset, seed), eval_env)
+    mean, std = evaluate(BehaviourCloning(dataset, seed), eval_env, args.eval_episodes)
     print(f"  behaviour cloning seed={seed} eval={mean:.1f}", flush=True)
     return dict(seed=seed, final_eval=float(mean), eval_std=float(std))
 
@@ -238,10 +231,9 @@ def main() -> None:
             save_results(out.with_suffix(".json"), runs, summarize(runs, behaviour, cloning), args=vars(args),
                          behaviour=behaviour, behaviour_cloning=cloning)
 
-    print(f"\n{'policy':<28}{'final eval (mean +- std over seeds)':>38}{'per seed':>30}")
-    for row in summarize(runs, behaviour, cloning):
-        per_seed = " ".join(f"{x:.0f}" for x in row.get("per_seed", []))
-        print(f"{row['policy']:<28}{row['final_mean']:>29.1f} +- {row['final_std']:<6.1f}{per_seed:>30}")
+    rows = summarize(runs, behaviour, cloning)
+    rows = [{**row, "per seed": " ".join(f"{x:.0f}" for x in row.get("per_seed", []))} for row in rows]
+    print_table(rows, ["policy", "final_mean", "final_std", "per seed"], "final eval, mean and std over seeds")
 
     plot_curves(
         {f"Offline EPR on {ENV_ID}": {("no pessimism" if r[0].config["beta"] == 0 else f"LCB {name}"): r

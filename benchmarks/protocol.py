@@ -33,27 +33,15 @@ FINAL_EVALS = 4  # the paper scores a run by the mean of its last 4 evaluations
 @dataclass(frozen=True)
 class EvalProtocol:
     """
-    Deterministic evaluation every ``eval_freq`` steps over ``eval_episodes`` episodes; the score of a run is its
-    mean return over its last ``final_evals`` evaluations.
+    Deterministic evaluation every ``eval_freq`` steps over ``eval_episodes`` episodes (:func:`evaluate`); the
+    score of a run is its mean return over its last :data:`FINAL_EVALS` evaluations (:func:`final_score`).
 
     :param eval_freq: steps (env steps online, gradient steps offline) between two evaluations
     :param eval_episodes: episodes per evaluation
-    :param final_evals: evaluations averaged into a run's score
     """
 
     eval_freq: int
     eval_episodes: int
-    final_evals: int = FINAL_EVALS
-
-    def evaluate(self, model: Any, env: Any) -> tuple[float, float]:
-        """
-        One evaluation of this protocol by hand: mean and std of the deterministic return.
-
-        :param model: anything with SB3's ``predict``
-        :param env: the evaluation env (a gymnasium env or a VecEnv; its RNG goes on from one evaluation to the next)
-        :return: mean and std over ``eval_episodes`` episodes
-        """
-        return evaluate(model, env, self.eval_episodes)
 
     def learn_and_evaluate(
         self,
@@ -77,7 +65,7 @@ class EvalProtocol:
         timesteps, means, stds = [], [], []
         for done in range(self.eval_freq, total + 1, self.eval_freq):
             learn(self.eval_freq)
-            mean, std = self.evaluate(model, env)
+            mean, std = evaluate(model, env, self.eval_episodes)
             timesteps.append(done)
             means.append(mean)
             stds.append(std)
@@ -85,17 +73,13 @@ class EvalProtocol:
                 on_eval(done, mean, std)
         return timesteps, means, stds
 
-    def as_dict(self) -> dict[str, int]:
-        """The protocol's settings (``eval_freq``, ``eval_episodes``, ``final_evals``)."""
-        return dataclasses.asdict(self)
-
 
 def evaluate(model: Any, env: Any, n_episodes: int) -> tuple[float, float]:
     """
     Mean and std of the deterministic return over ``n_episodes`` (SB3's ``evaluate_policy``, with the state).
 
     :param model: anything with SB3's ``predict``
-    :param env: the evaluation env
+    :param env: the evaluation env (a gymnasium env or a VecEnv; its RNG goes on from one evaluation to the next)
     :param n_episodes: episodes to run
     :return: mean and std of the episode returns
     """
@@ -294,15 +278,20 @@ def seed_statistics(runs: list[RunResult], final_evals: int = FINAL_EVALS) -> di
     }
 
 
-def print_table(rows: list[dict[str, Any]], columns: list[str], title: str = "") -> None:
+def print_table(rows: list[dict[str, Any]], columns: list[str], title: str = "",
+                formats: dict[str, str] | None = None) -> None:
     """
-    Print rows as an aligned text table (numbers with one decimal).
+    Print rows as an aligned text table (numbers with one decimal unless ``formats`` says otherwise).
 
     :param rows: one dict per row
     :param columns: the keys to print, in order
     :param title: printed above the table
+    :param formats: column -> format spec of its floats (``".3f"``)
     """
-    cells = [[f"{row[c]:.1f}" if isinstance(row[c], float) else str(row[c]) for c in columns] for row in rows]
+    def text(column: str, value: Any) -> str:
+        return format(value, (formats or {}).get(column, ".1f")) if isinstance(value, float) else str(value)
+
+    cells = [[text(c, row[c]) for c in columns] for row in rows]
     widths = [max(len(c), *(len(r[i]) for r in cells)) for i, c in enumerate(columns)] if cells else [len(c) for c in columns]
     if title:
         print(f"\n{title}")

@@ -41,7 +41,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
-from benchmarks.protocol import arguments, write_json
+from benchmarks.protocol import arguments, print_table, write_json
 from benchmarks.image_buffer_memory import array_bytes  # the buffer's numpy bytes, counted in one place
 from sb3_epr import EPR
 from sb3_epr.common.buffers import HistoryReplayBuffer
@@ -342,10 +342,8 @@ def main() -> None:
     result: dict[str, Any] = {"device": args.device, "torch_threads": th.get_num_threads(), "torch": th.__version__}
     result["equal_widths"] = equal_widths(args.device, args.rounds, args.updates)
     eq = result["equal_widths"]
-    print(f"\nEqual widths (Pendulum-v1, batch 256, {th.get_num_threads()} torch threads, {args.device})")
-    print(f"{'algorithm':12s} {'updates/s':>10s}")
-    print(f"{'EPR':12s} {eq['epr_updates_per_s']:10.1f}")
-    print(f"{'SAC':12s} {eq['sac_updates_per_s']:10.1f}")
+    rates = [{"algorithm": name, "updates/s": eq[f"{name.lower()}_updates_per_s"]} for name in ("EPR", "SAC")]
+    print_table(rates, ["algorithm", "updates/s"], f"Equal widths (Pendulum-v1, batch 256, {th.get_num_threads()} threads)")
     print(f"EPR / SAC per round: {[round(r, 3) for r in eq['ratios']]}, median {eq['ratio_median']:.3f}")
 
     if not args.skip_paper:
@@ -356,22 +354,14 @@ def main() -> None:
         sac = filled(SAC("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=args.device, **PAPER_SAC))
         rows.append(paper_sizes("SAC (critic 1024x3)", sac, args.device, args.paper_updates, args.repeats))
         result["paper_sizes"] = rows
-        print("\nPaper sizes: FLOPs of one update against the matmul rate at the same shapes")
-        print(f"{'model':22s} {'GFLOP':>7s} {'s/update':>9s} {'GFLOP/s':>8s} {'matmul GFLOP/s':>15s} {'fraction':>9s}")
-        for row in rows:
-            print(
-                f"{row['model']:22s} {row['update_gflop']:7.2f} {row['update_seconds']:9.3f} "
-                f"{row['achieved_gflops_per_s']:8.1f} {row['matmul_gflops_per_s']:15.1f} {row['fraction_of_matmul_rate']:9.2f}"
-            )
+        columns = ["model", "update_gflop", "update_seconds", "achieved_gflops_per_s", "matmul_gflops_per_s"]
+        formats = {"update_gflop": ".2f", "update_seconds": ".3f", "fraction_of_matmul_rate": ".2f"}
+        title = "Paper sizes: FLOPs of one update against the matmul rate at the same shapes"
+        print_table(rows, [*columns, "fraction_of_matmul_rate"], title, formats)
 
     result["buffer_bytes_per_step"] = [buffer_bytes("Pendulum-v1"), buffer_bytes("HalfCheetah-v5")]
-    print("\nReplay buffer bytes per stored step")
-    print(f"{'env':16s} {'SB3 ReplayBuffer':>17s} {'History L=1':>12s} {'History L=8':>12s} {'ratio L=8':>10s}")
-    for row in result["buffer_bytes_per_step"]:
-        print(
-            f"{row['env']:16s} {row['sb3_replay_buffer']:17.1f} {row['history_L1']:12.1f} {row['history_L8']:12.1f} "
-            f"{row['ratio_L8']:10.3f}"
-        )
+    columns = ["env", "sb3_replay_buffer", "history_L1", "history_L8", "ratio_L8"]
+    print_table(result["buffer_bytes_per_step"], columns, "Replay buffer bytes per stored step", {"ratio_L8": ".3f"})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, result)
     print(f"\nwrote {args.out}")
