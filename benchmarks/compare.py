@@ -13,8 +13,8 @@ Algorithms (``--algos``): EPR (``zoo_configs/epr.yml``); SB3 SAC; sb3-contrib TQ
 causal Transformer features extractor, ``sb3_epr.common.history_encoders``) and EPR+GRU (EPR with a GRU in its
 history encoder f, ``zoo_configs/benchmark/epr_gru.yml``). The peers' hyper-parameters are in
 ``zoo_configs/benchmark/<algo>.yml`` (rl-zoo3's own entries where it has one). SAC (SB3) is SB3's SAC at its own
-defaults (``zoo_configs/benchmark/sac_sb3.yml``); EPR (detached) and EPR (compiled) are EPR with
-``critic_trains_encoder=False`` or ``compile_update=True``.
+defaults (``zoo_configs/benchmark/sac_sb3.yml``); EPR (detached), EPR (compiled) and EPR (no bonus) are EPR with
+``critic_trains_encoder=False``, ``compile_update=True`` or ``bonus_coef=0`` (on ``--epr-config``, as EPR).
 
 ``--config NAME`` takes the settings of a named configuration (:data:`CONFIGURATIONS`: algorithms, envs, seeds,
 steps, evaluation protocol, ``--params``, results folder); options given with it override them.
@@ -111,6 +111,7 @@ ALGOS: dict[str, AlgoSpec] = {
     "epr_gru": AlgoSpec("epr", CONFIGS / "benchmark" / "epr_gru.yml", "EPR+GRU", pomdp_only=True),
     "epr_detached": AlgoSpec("epr", CONFIGS / "epr.yml", "EPR (detached)", params=("critic_trains_encoder:False",)),
     "epr_compiled": AlgoSpec("epr", CONFIGS / "epr.yml", "EPR (compiled)", params=("compile_update:True",)),
+    "epr_no_bonus": AlgoSpec("epr", CONFIGS / "epr.yml", "EPR (no bonus)", params=("bonus_coef:0.0",)),
     "sac_sb3": AlgoSpec("sac", CONFIGS / "benchmark" / "sac_sb3.yml", "SAC (SB3)"),
     "sac_sb3_history": AlgoSpec(
         "sac",
@@ -123,7 +124,9 @@ ALGOS: dict[str, AlgoSpec] = {
 
 # Named configurations (--config NAME): the settings of a grid whose results are committed, so that its command
 # stays short. "learning": EPR against SB3's SAC on Pendulum-v1 and its POMDP, EPR's ablations (f detached from
-# the critic, the compiled update) beside it; "pomdp_learning": EPR (L = 4) against SB3's SAC on HopperNoVel-v5.
+# the critic, the compiled update) beside it; "pomdp_learning": EPR (L = 4) against SB3's SAC on HopperNoVel-v5;
+# "exploration": EPR with the elliptical bonus (beta = 5) against EPR without it, small networks, on
+# MountainCarContinuous-v0 (the sparse DM Control tasks with --envs).
 CONFIGURATIONS: dict[str, dict[str, Any]] = {
     "learning": dict(
         algos=["epr", "epr_detached", "epr_compiled", "sac_sb3", "sac_sb3_history"],
@@ -143,6 +146,16 @@ CONFIGURATIONS: dict[str, dict[str, Any]] = {
         eval_episodes=5,
         params=["learning_starts:5000"],
         out=RESULTS / "pomdp_learning",
+    ),
+    "exploration": dict(
+        algos=["epr", "epr_no_bonus"],
+        envs=["MountainCarContinuous-v0"],
+        seeds=[0, 1, 2],
+        steps=50_000,
+        eval_freq=5_000,
+        eval_episodes=3,
+        epr_config=str(CONFIGS / "benchmark" / "epr_exploration.yml"),
+        out=RESULTS / "exploration",
     ),
 }
 
@@ -171,7 +184,8 @@ def grid(algos: list[str], envs: list[str], seeds: list[int]) -> list[tuple[str,
 def zoo_arguments(spec: dict[str, Any], log_folder: str) -> list[str]:
     """The ``python -m sb3_epr.zoo`` arguments of one run (the same for the grid and for a run by hand)."""
     algo = ALGOS[spec["algo"]]
-    config = spec["epr_config"] if spec["algo"] in ("epr", "epr_detached", "epr_compiled") else str(algo.config)
+    follows_epr_config = algo.zoo_algo == "epr" and algo.config == ALGOS["epr"].config  # EPR and its ablations
+    config = spec["epr_config"] if follows_epr_config else str(algo.config)
     arguments = [
         "train",
         "--algo",

@@ -37,7 +37,7 @@ def test_every_committed_run_file_is_a_run_result():
         assert set(run.config) == set(compare.protocol(run.config)), path
 
 
-@pytest.mark.parametrize("config, stored", [("learning", 24), ("pomdp_learning", 4)])
+@pytest.mark.parametrize("config, stored", [("learning", 24), ("pomdp_learning", 4), ("exploration", 6)])
 def test_named_configuration_reuses_its_committed_runs(tmp_path, capsys, config, stored):
     """``--config NAME --stored-only`` finds every committed run of the configuration and writes its committed table."""
     import shutil

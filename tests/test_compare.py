@@ -21,7 +21,7 @@ def test_grid_skips_mdp_envs_for_pomdp_only_algos():
     runs = compare.grid(list(compare.ALGOS), ["Pendulum-v1", "PendulumNoVel-v1", "DMC-walker-run-pomdp-v0"], [0, 1])
     assert ("sac_history", "Pendulum-v1", 0) not in runs and ("recurrent_ppo", "Pendulum-v1", 1) not in runs
     assert ("recurrent_ppo", "PendulumNoVel-v1", 1) in runs and ("sac_history", "DMC-walker-run-pomdp-v0", 0) in runs
-    assert len(runs) == 2 * (7 + 13 + 13)
+    assert len(runs) == 2 * (8 + 14 + 14)
     # every algorithm's config is a real file, and every run's arguments name it with the same eval protocol
     spec = dict(algo="tqc", env="Pendulum-v1", seed=3, steps=10, eval_freq=5, eval_episodes=2, epr_config="x.yml")
     arguments = compare.zoo_arguments({**spec, "threads": 1, "device": "cpu"}, "logs")
