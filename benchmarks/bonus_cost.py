@@ -17,7 +17,7 @@ import time
 import numpy as np
 import torch as th
 
-from benchmarks.protocol import arguments, write_json
+from benchmarks.protocol import arguments, print_table, write_json
 from benchmarks.speed import PAPER_EPR  # the paper's network sizes, in one place
 from sb3_epr import EPR
 from sb3_epr.common.bonus import ConfidenceBonusCallback
@@ -86,13 +86,12 @@ def main() -> None:
     rows = [measure(n, args.updates, args.rounds, args.refresh_interval) for n in args.sizes]
     if args.paper_rounds > 0:  # n = 1024 is what the paper's sizes pair with (zoo_configs/epr_paper.yml)
         rows.append(measure(1024, args.updates, args.paper_rounds, args.refresh_interval, paper=True))
-    print(f"{'sizes':>8}{'n':>6}{'update ms':>11}{'+bonus ms':>11}{'solve ms':>10}{'rebuild ms':>12}"
-          f"{'overhead (train)':>18}{'overhead (solve)':>18}")
-    for r in rows:
-        print(f"{r['sizes']:>8}{r['n']:>6}"
-              f"{r['update_s'] * 1e3:>11.2f}{r['update_with_bonus_s'] * 1e3:>11.2f}{r['solve_s'] * 1e3:>10.2f}"
-              f"{r['rebuild_s'] * 1e3:>12.1f}{r['overhead_measured']:>18.1%}{r['overhead_solve']:>18.1%}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+    times = ["update_s", "update_with_bonus_s", "solve_s", "rebuild_s"]
+    shown = [{**r, **{key.removesuffix("_s") + " ms": 1e3 * r[key] for key in times}} for r in rows]
+    columns = ["sizes", "n", *(key.removesuffix("_s") + " ms" for key in times), "overhead_measured", "overhead_solve"]
+    formats = {"update ms": ".2f", "update_with_bonus ms": ".2f", "solve ms": ".2f", "overhead_measured": ".1%",
+               "overhead_solve": ".1%"}  # fmt: skip
+    print_table(shown, columns, formats=formats)
     write_json(args.out, dict(args=vars(args), rows=rows))
 
 

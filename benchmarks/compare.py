@@ -77,9 +77,6 @@ def block_markers(block: str) -> tuple[str, str]:
     return f"<!-- {block}:start -->", f"<!-- {block}:end -->"
 
 
-README_START, README_END = block_markers("compare")  # the default block's markers
-
-
 @dataclass(frozen=True)
 class AlgoSpec:
     """

@@ -189,7 +189,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f" benchmarks.cross_grid {command}`."
     )
     table = markdown(summary, header)
-    args.out.mkdir(parents=True, exist_ok=True)
     write_text(args.out / "cross_grid.md", table)
     report = {"rows": dict(args.row), "final_evals": args.final_evals, "reps": args.reps, "summary": summary}
     write_json(args.out / "cross_grid.json", report)

@@ -92,7 +92,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         runs[f"{run.algo} {run.env} s{run.seed}"] = run_rows(run)
     command = shlex.join(argv if argv is not None else sys.argv[1:])
     header = f"Diagnostics at each evaluation. Command: `python -m benchmarks.diagnose {command}`."
-    args.out.mkdir(parents=True, exist_ok=True)
     table = markdown(runs, header)
     write_text(args.out / "diagnose.md", table)
     write_json(args.out / "diagnose.json", {"command": command, "runs": runs})

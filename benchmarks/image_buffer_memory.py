@@ -46,7 +46,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
-from benchmarks.protocol import arguments, write_json
+from benchmarks.protocol import arguments, print_table, write_json
 from sb3_epr import EPR
 from sb3_epr.common.buffers import HistoryReplayBuffer
 
@@ -204,12 +204,8 @@ def render_part(args: argparse.Namespace) -> dict[str, Any]:
         f"\nEPR CnnPolicy (NatureCNN) on FetchReachPixelsImage-v4 {args.image}x{args.image}, "
         f"history_length=4, batch_size={args.render_batch_size}, 1 torch thread"
     )
-    print(f"{'phase':26s} {'steps':>6s} {'wall s':>8s} {'env s':>7s} {'render s':>9s} {'render %':>9s} {'env %':>7s}")
-    for row in rows:
-        print(
-            f"{row['phase']:26s} {row['steps']:6d} {row['wall_s']:8.1f} {row['env_s']:7.2f} {row['render_s']:9.2f} "
-            f"{100 * row['render_fraction']:9.2f} {100 * row['env_fraction']:7.2f}"
-        )
+    formats = {"env_s": ".2f", "render_s": ".2f", "render_fraction": ".2%", "env_fraction": ".2%"}
+    print_table(rows, ["phase", "steps", "wall_s", "env_s", "render_s", "render_fraction", "env_fraction"], formats=formats)
     return {"config": {"env_id": "FetchReachPixelsImage-v4", "image": args.image, **config}, "results": rows}
 
 
@@ -229,7 +225,6 @@ def main() -> None:
         results["memory"] = memory_part(args)
     if args.part in ("all", "render"):
         results["render_fraction"] = render_part(args)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, results)
     print(f"wrote {args.out}")
 

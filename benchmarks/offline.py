@@ -209,8 +209,6 @@ def main() -> None:
     parser.add_argument("--gradient-steps", type=int, default=10_000)
     args = parser.parse_args()
     th.set_num_threads(1)
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("MINARI_DATASETS_PATH", tempfile.mkdtemp(prefix="sb3_epr_minari_"))
 
     start = time.perf_counter()
@@ -228,7 +226,7 @@ def main() -> None:
     for seed in args.seeds:
         for beta in args.betas:
             runs[f"{setting(beta)}@{seed}"] = offline_run(dataset, beta, seed, args)
-            save_results(out.with_suffix(".json"), runs, summarize(runs, behaviour, cloning), args=vars(args),
+            save_results(args.out.with_suffix(".json"), runs, summarize(runs, behaviour, cloning), args=vars(args),
                          behaviour=behaviour, behaviour_cloning=cloning)
 
     rows = summarize(runs, behaviour, cloning)
@@ -238,7 +236,7 @@ def main() -> None:
     plot_curves(
         {f"Offline EPR on {ENV_ID}": {("no pessimism" if r[0].config["beta"] == 0 else f"LCB {name}"): r
                                       for name, r in group_runs(runs.values()).items()}},
-        out.with_suffix(".png"),
+        args.out.with_suffix(".png"),
         references={"behaviour policy": behaviour["mean"]},
     )
 

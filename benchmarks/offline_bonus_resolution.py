@@ -27,7 +27,7 @@ import numpy as np
 import torch as th
 
 from benchmarks.offline import ENV_ID, behaviour_dataset  # the same dataset builder as the offline benchmark
-from benchmarks.protocol import arguments, evaluate, write_json
+from benchmarks.protocol import arguments, evaluate, print_table, write_json
 from benchmarks.speed import PAPER_EPR  # the paper's network sizes
 from sb3_epr import EPR
 from sb3_epr.common.bonus import OptimismBonusCallback
@@ -101,16 +101,11 @@ def main() -> None:
         np.random.seed(args.seed)  # the same dataset states for every beta
         rows.append(dict(beta=beta, eval_return=float(mean), **resolution(model, beta, args.states, args.grid)))
         print(f"  beta={beta:g} eval={mean:.1f}", flush=True)
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(out, dict(args=vars(args), behaviour_return=float(np.mean(returns)), rows=rows))
-    print("\nmean |action - data action| over dataset states (actor's units, actions in [-1, 1])")
-    header = ("beta", "eval", "least b", "max Q", "max Q^", "actor", "|a_data|", "b spread", "b(data)", "Q spread")
-    print("".join(f"{name:>10}" for name in header))
-    for r in rows:
-        values = (r["beta"], r["eval_return"], r["least_bonus"], r["largest_q"], r["largest_q_hat"], r["actor"],
-                  r["data_action_scale"], r["bonus_spread"], r["bonus_at_data_mean"], r["q_spread"])
-        print(f"{values[0]:>10g}{values[1]:>10.1f}" + "".join(f"{v:>10.3f}" for v in values[2:]))
+    write_json(args.out, dict(args=vars(args), behaviour_return=float(np.mean(returns)), rows=rows))
+    columns = ["beta", "eval_return", "least_bonus", "largest_q", "largest_q_hat", "actor", "data_action_scale",
+               "bonus_spread", "bonus_at_data_mean", "q_spread"]  # fmt: skip
+    formats = {"beta": "g", "eval_return": ".1f"} | {column: ".3f" for column in columns[2:]}
+    print_table(rows, columns, "mean |action - data action| over dataset states (actor's units, actions in [-1, 1])", formats)
 
 
 if __name__ == "__main__":

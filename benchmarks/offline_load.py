@@ -102,7 +102,6 @@ def main() -> None:
         )
     shown = [{**row, **{key: f"{row[key]:.3g}" for key in ("before_s", "after_s", "speedup")}} for row in rows]
     print_table(shown, ["env", "transitions", "before_s", "after_s", "speedup", "same_windows"], "offline dataset load")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     machine = dict(processor=platform.processor(), machine=platform.machine(), node=platform.node())
     write_json(args.out, dict(args=vars(args), machine=machine, rows=rows))
     print(f"wrote {args.out}")

@@ -6,7 +6,7 @@ What every benchmark shares: one evaluation protocol, one result schema, the sta
   score is its mean return over the last ``final_evals`` = 4 evaluations, as in the paper.
 - :class:`RunResult`: one run (algorithm, env, seed, evaluation curve, wall time, config) and its JSON form,
   ``{"algo", "env", "seed", "timesteps", "mean_returns", "wall_s", "config", "unit", "extra"}``. Result files are
-  ``{"summary": ..., "runs": {key: RunResult}}``; :func:`load_results` / :func:`save_results` read and write them.
+  ``{"summary": ..., "runs": {key: RunResult}}``, written by :func:`save_results`.
 - :func:`iqm`, :func:`improvement_probability`, :func:`interval_estimates`: rliable's statistics (IQM, P(X > Y),
   95% stratified bootstrap CIs), vectorised.
 - :func:`plot_curves`: the learning-curve figure of every script, drawn with rliable's
@@ -150,19 +150,6 @@ def final_score(mean_returns: list[float] | np.ndarray, final_evals: int = FINAL
     :param final_evals: how many of the last ones are averaged
     """
     return float(np.mean(np.asarray(mean_returns)[-final_evals:]))
-
-
-def load_results(path: pathlib.Path) -> tuple[dict[str, RunResult], Any]:
-    """
-    The runs and the summary of a result file (empty when the file does not exist).
-
-    :param path: a result file (:func:`save_results`)
-    :return: run key -> run, and the file's summary (None if it has none)
-    """
-    if not path.exists():
-        return {}, None
-    data = json.loads(path.read_text())
-    return {key: RunResult.from_json(record) for key, record in data["runs"].items()}, data.get("summary")
 
 
 def save_results(path: pathlib.Path, runs: dict[str, RunResult], summary: Any, **header: Any) -> None:

@@ -25,7 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
 
-from benchmarks.protocol import arguments, write_json
+from benchmarks.protocol import arguments, print_table, write_json
 from sb3_epr.wrappers import register_envs
 
 
@@ -108,16 +108,8 @@ def main() -> None:
     args = parser.parse_args()
 
     results = run(args.steps, args.size)
-    header = f"{'env':<26} {'fast':>5} {'size':>5} {'render FPS':>11} {'step FPS (state)':>17} {'step FPS (pixels)':>18}"
-    header += f" {'render frac':>12}"
-    print(header)
-    print("-" * len(header))
-    for res in results:
-        print(
-            f"{res['env_id']:<26} {res['fast_render']!s:>5} {res['size']:>5} {res['render_fps']:>11.1f} "
-            f"{res['step_fps_state']:>17.1f} "
-            f"{res['step_fps_pixels']:>18.1f} {res['render_fraction']:>12.1%}"
-        )
+    columns = ["env_id", "fast_render", "size", "render_fps", "step_fps_state", "step_fps_pixels", "render_fraction"]
+    print_table(results, columns, formats={"render_fraction": ".1%"})
     payload = {
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count()},
         "mujoco_gl": os.environ.get("MUJOCO_GL"),

@@ -61,14 +61,27 @@ def filled(model: BaseAlgorithm, steps: int = 600) -> BaseAlgorithm:
     return model
 
 
-def updates_per_second(model: BaseAlgorithm, n_updates: int) -> float:
-    if th.cuda.is_available() and model.device.type == "cuda":
+def sync(device: str) -> None:
+    """Wait for the GPU's queued work (so that it is timed); nothing on a CPU."""
+    if device == "cuda":
         th.cuda.synchronize()
+
+
+def updates_per_second(model: BaseAlgorithm, n_updates: int) -> float:
+    sync(model.device.type)
     start = time.perf_counter()
     model.train(n_updates, 256)
-    if th.cuda.is_available() and model.device.type == "cuda":
-        th.cuda.synchronize()
+    sync(model.device.type)
     return n_updates / (time.perf_counter() - start)
+
+
+def interleaved(first: BaseAlgorithm, second: BaseAlgorithm, rounds: int, n_updates: int) -> tuple[list[float], list[float]]:
+    """Updates/s of two models, measured round by round (the first, then the second, in each round)."""
+    first_rates, second_rates = [], []
+    for _ in range(rounds):
+        first_rates.append(updates_per_second(first, n_updates))
+        second_rates.append(updates_per_second(second, n_updates))
+    return first_rates, second_rates
 
 
 def equal_widths(device: str, rounds: int, n_updates: int) -> dict[str, Any]:
@@ -78,10 +91,7 @@ def equal_widths(device: str, rounds: int, n_updates: int) -> dict[str, Any]:
     )
     epr.train(5, 256)  # warm up
     sac.train(5, 256)
-    epr_rates, sac_rates = [], []
-    for _ in range(rounds):
-        epr_rates.append(updates_per_second(epr, n_updates))
-        sac_rates.append(updates_per_second(sac, n_updates))
+    epr_rates, sac_rates = interleaved(epr, sac, rounds, n_updates)
     ratios = [e / s for e, s in zip(epr_rates, sac_rates, strict=True)]
     return {
         "epr_updates_per_s": statistics.median(epr_rates),
@@ -120,12 +130,10 @@ def matmul_rate(calls: list[tuple[str, tuple[int, ...], tuple[int, ...]]], devic
     run()
     best = float("inf")
     for _ in range(repeats):
-        if device == "cuda":
-            th.cuda.synchronize()
+        sync(device)
         start = time.perf_counter()
         run()
-        if device == "cuda":
-            th.cuda.synchronize()
+        sync(device)
         best = min(best, time.perf_counter() - start)
     return {"matmul_flops": float(flops), "matmul_seconds": best, "matmul_gflops_per_s": flops / best / 1e9}
 
@@ -140,10 +148,7 @@ def paper_sizes(name: str, model: BaseAlgorithm, device: str, n_updates: int, re
     with recorder:
         model.train(1, 256)
     rate = matmul_rate(recorder.calls, device, repeats)
-    times = []
-    for _ in range(repeats):
-        times.append(1.0 / updates_per_second(model, n_updates))
-    update_seconds = min(times)
+    update_seconds = min(1.0 / updates_per_second(model, n_updates) for _ in range(repeats))
     achieved = update_flops / update_seconds / 1e9
     return {
         "model": name,
@@ -169,17 +174,12 @@ def buffer_bytes(env_id: str) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- compile_update (python -m benchmarks.speed --compile)
-def _sync(device: str) -> None:
-    if device == "cuda":
-        th.cuda.synchronize()
-
-
 def compile_seconds(model: EPR, eager_update_seconds: float) -> float:
     """Seconds of the first compiled train(1) call (tracing + inductor + one update) minus one eager update."""
-    _sync(str(model.device.type))
+    sync(model.device.type)
     start = time.perf_counter()
     model.train(1, 256)
-    _sync(str(model.device.type))
+    sync(model.device.type)
     if not model.update_is_compiled:
         raise RuntimeError("compile_update fell back to the eager step: nothing compiled to measure")
     return time.perf_counter() - start - eager_update_seconds
@@ -195,10 +195,7 @@ def compiled_updates(device: str, rounds: int, n_updates: int, sizes: dict[str, 
     eager_update = 1.0 / updates_per_second(eager, 2)
     compile_s = compile_seconds(compiled, eager_update)  # type: ignore[arg-type]
     compiled.train(2, 256)
-    eager_rates, compiled_rates = [], []
-    for _ in range(rounds):
-        eager_rates.append(updates_per_second(eager, n_updates))
-        compiled_rates.append(updates_per_second(compiled, n_updates))
+    eager_rates, compiled_rates = interleaved(eager, compiled, rounds, n_updates)
     ratios = [c / e for c, e in zip(compiled_rates, eager_rates, strict=True)]
     eager_ups, compiled_ups = statistics.median(eager_rates), statistics.median(compiled_rates)
     saved = 1.0 / eager_ups - 1.0 / compiled_ups
@@ -219,10 +216,7 @@ def compiled_updates(device: str, rounds: int, n_updates: int, sizes: dict[str, 
 def paper_fraction(eager: EPR, compiled: EPR, device: str, n_updates: int, repeats: int) -> dict[str, Any]:
     """The fraction of the matmul rate, eager and compiled: FLOPs counted on the eager update (the same math)."""
     row = paper_sizes("EPR eager (paper sizes)", eager, device, n_updates, repeats)
-    times = []
-    for _ in range(repeats):
-        times.append(1.0 / updates_per_second(compiled, n_updates))
-    compiled_seconds = min(times)
+    compiled_seconds = min(1.0 / updates_per_second(compiled, n_updates) for _ in range(repeats))
     achieved = row["update_gflop"] / compiled_seconds
     return {
         "eager": row,
@@ -316,7 +310,6 @@ def compile_main(args: argparse.Namespace) -> None:
         print("\nWhole loop (learn(), defaults, Pendulum-v1), env steps/s:", rates)
         print({k: round(v, 3) for k, v in loop.items() if k.startswith("epr_compiled_over") and not k.endswith("rounds")})
     result["load_average_at_end"] = os.getloadavg()
-    args.compile_out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.compile_out, result)
     print(f"\nwrote {args.compile_out}")
 
@@ -362,7 +355,6 @@ def main() -> None:
     result["buffer_bytes_per_step"] = [buffer_bytes("Pendulum-v1"), buffer_bytes("HalfCheetah-v5")]
     columns = ["env", "sb3_replay_buffer", "history_L1", "history_L8", "ratio_L8"]
     print_table(result["buffer_bytes_per_step"], columns, "Replay buffer bytes per stored step", {"ratio_L8": ".3f"})
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, result)
     print(f"\nwrote {args.out}")
 

@@ -16,7 +16,6 @@ from benchmarks.protocol import (
     RunResult,
     arguments,
     final_score,
-    load_results,
     plot_curves,
     save_results,
     seed_statistics,
@@ -100,9 +99,9 @@ def test_run_result_json_round_trip(tmp_path):
     )
     assert RunResult.from_json(json.loads(json.dumps(run.to_json()))) == run
     save_results(tmp_path / "r.json", {"epr@3": run}, [{"run": "epr"}], note="x")
-    runs, summary = load_results(tmp_path / "r.json")
-    assert runs == {"epr@3": run} and summary == [{"run": "epr"}]
-    assert list(json.loads((tmp_path / "r.json").read_text())) == ["note", "summary", "runs"]
+    stored = json.loads((tmp_path / "r.json").read_text())
+    assert list(stored) == ["note", "summary", "runs"] and stored["summary"] == [{"run": "epr"}]
+    assert {key: RunResult.from_json(record) for key, record in stored["runs"].items()} == {"epr@3": run}
     with pytest.raises(ValueError, match="unknown keys"):
         RunResult.from_json({**run.to_json(), "steps": 20})
     nan = RunResult.from_json(json.loads(json.dumps(RunResult("a", "e", 0, [1], [0.0]).to_json())))

@@ -89,7 +89,8 @@ def test_docs_page_blocks_are_replaced_one_at_a_time(tmp_path):
 
 def test_two_run_grid_on_local_ray(tmp_path):
     readme = tmp_path / "README.md"
-    readme.write_text(f"# title\n\n{compare.README_START}\nold\n{compare.README_END}\n\nafter\n")
+    start, end = compare.block_markers("compare")
+    readme.write_text(f"# title\n\n{start}\nold\n{end}\n\nafter\n")
     out = tmp_path / "grid"
     command = [
         sys.executable, "-m", "benchmarks.compare", "--algos", "epr", "sac", "--envs", "Pendulum-v1",
@@ -127,7 +128,7 @@ def test_two_run_grid_on_local_ray(tmp_path):
         data = (out / name).read_bytes()
         assert data[:8] == PNG_MAGIC and len(data) > 2000, name
     text = readme.read_text()
-    assert "old" not in text and rows[0] in text and text.endswith(f"{compare.README_END}\n\nafter\n")
+    assert "old" not in text and rows[0] in text and text.endswith(f"{end}\n\nafter\n")
 
     # resume: nothing is recomputed, the stored runs are reused as they are
     stored = {p.name: p.read_text() for p in (out / "runs").glob("*.json")}
