@@ -46,7 +46,7 @@ import shlex
 import shutil
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -93,7 +93,7 @@ class AlgoSpec:
     config: pathlib.Path
     label: str
     pomdp_only: bool = False
-    params: tuple[str, ...] = field(default=())
+    params: tuple[str, ...] = ()
 
 
 ALGOS: dict[str, AlgoSpec] = {

@@ -11,6 +11,7 @@ What every benchmark shares: one evaluation protocol, one result schema, the sta
   95% stratified bootstrap CIs), vectorised.
 - :func:`plot_curves`: the learning-curve figure of every script, drawn with rliable's
   ``plot_sample_efficiency_curve`` (IQM over seeds and its 95% bootstrap CI).
+- :func:`markdown_table` (with :func:`interval_text`) and :func:`print_table`: the tables, in Markdown and on screen.
 - :func:`write_text` / :func:`write_json`: the one way results are written (whole, then renamed into place);
   :func:`arguments`: the one argument parser, each shared option under one name.
 """

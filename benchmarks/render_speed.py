@@ -11,7 +11,7 @@ with random actions:
 
 Usage::
 
-    MUJOCO_GL=egl python -m benchmarks.render_speed [--steps 300] [--size 84] [--output benchmarks/results/render_speed.json]
+    MUJOCO_GL=egl python -m benchmarks.render_speed [--steps 300] [--size 84] [--out benchmarks/results/render_speed.json]
 """
 
 import os
