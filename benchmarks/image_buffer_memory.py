@@ -46,6 +46,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
+from benchmarks.protocol import arguments, print_table, write_json
 from sb3_epr import EPR
 from sb3_epr.common.buffers import HistoryReplayBuffer
 
@@ -203,17 +204,13 @@ def render_part(args: argparse.Namespace) -> dict[str, Any]:
         f"\nEPR CnnPolicy (NatureCNN) on FetchReachPixelsImage-v4 {args.image}x{args.image}, "
         f"history_length=4, batch_size={args.render_batch_size}, 1 torch thread"
     )
-    print(f"{'phase':26s} {'steps':>6s} {'wall s':>8s} {'env s':>7s} {'render s':>9s} {'render %':>9s} {'env %':>7s}")
-    for row in rows:
-        print(
-            f"{row['phase']:26s} {row['steps']:6d} {row['wall_s']:8.1f} {row['env_s']:7.2f} {row['render_s']:9.2f} "
-            f"{100 * row['render_fraction']:9.2f} {100 * row['env_fraction']:7.2f}"
-        )
+    formats = {"env_s": ".2f", "render_s": ".2f", "render_fraction": ".2%", "env_fraction": ".2%"}
+    print_table(rows, ["phase", "steps", "wall_s", "env_s", "render_s", "render_fraction", "env_fraction"], formats=formats)
     return {"config": {"env_id": "FetchReachPixelsImage-v4", "image": args.image, **config}, "results": rows}
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = arguments(__doc__, out=RESULTS / "image_buffer_memory.json")
     parser.add_argument("--part", choices=["all", "memory", "render"], default="all")
     parser.add_argument("--size", type=int, default=100_000, help="buffer size (steps)")
     parser.add_argument("--image", type=int, default=84, help="image side (frames are 3 x image x image uint8)")
@@ -221,7 +218,6 @@ def main() -> None:
     parser.add_argument("--render-warmup", type=int, default=100, help="random warm-up steps of the render run")
     parser.add_argument("--render-train", type=int, default=100, help="training steps (updates) of the render run")
     parser.add_argument("--render-batch-size", type=int, default=32)
-    parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "image_buffer_memory.json")
     args = parser.parse_args()
     th.set_num_threads(1)
     results: dict[str, Any] = json.loads(args.out.read_text()) if args.out.exists() else {}
@@ -229,8 +225,7 @@ def main() -> None:
         results["memory"] = memory_part(args)
     if args.part in ("all", "render"):
         results["render_fraction"] = render_part(args)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1))
+    write_json(args.out, results)
     print(f"wrote {args.out}")
 
 

@@ -1,20 +1,25 @@
 """
 What every benchmark shares: one evaluation protocol, one result schema, the statistics and one curve plot.
 
-- :class:`EvalProtocol`: deterministic evaluation every ``eval_freq`` steps over ``eval_episodes`` episodes (SB3's
-  ``EvalCallback`` while learning, :func:`evaluate` where a script steps by hand, e.g. offline); a run's score is
-  its mean return over the last ``final_evals`` = 4 evaluations, as in the paper.
+- :class:`EvalProtocol`: deterministic evaluation every ``eval_freq`` steps over ``eval_episodes`` episodes (rl-zoo3's
+  ``EvalCallback`` in ``benchmarks.compare``, :func:`evaluate` where a script steps by hand, e.g. offline); a run's
+  score is its mean return over the last ``final_evals`` = 4 evaluations, as in the paper.
 - :class:`RunResult`: one run (algorithm, env, seed, evaluation curve, wall time, config) and its JSON form,
   ``{"algo", "env", "seed", "timesteps", "mean_returns", "wall_s", "config", "unit", "extra"}``. Result files are
-  ``{"summary": ..., "runs": {key: RunResult}}``; :func:`load_results` / :func:`save_results` read and write them.
+  ``{"summary": ..., "runs": {key: RunResult}}``, written by :func:`save_results`.
 - :func:`iqm`, :func:`improvement_probability`, :func:`interval_estimates`: rliable's statistics (IQM, P(X > Y),
   95% stratified bootstrap CIs), vectorised.
 - :func:`plot_curves`: the learning-curve figure of every script, drawn with rliable's
   ``plot_sample_efficiency_curve`` (IQM over seeds and its 95% bootstrap CI).
+- :func:`markdown_table` (with :func:`interval_text`) and :func:`print_table`: the tables, in Markdown and on screen.
+- :func:`write_text` / :func:`write_json`: the one way results are written (whole, then renamed into place);
+  :func:`arguments`: the one argument parser, each shared option under one name.
 """
 
+import argparse
 import dataclasses
 import json
+import os
 import pathlib
 import tempfile
 from collections.abc import Callable, Iterable
@@ -29,41 +34,15 @@ FINAL_EVALS = 4  # the paper scores a run by the mean of its last 4 evaluations
 @dataclass(frozen=True)
 class EvalProtocol:
     """
-    Deterministic evaluation every ``eval_freq`` steps over ``eval_episodes`` episodes; the score of a run is its
-    mean return over its last ``final_evals`` evaluations.
+    Deterministic evaluation every ``eval_freq`` steps over ``eval_episodes`` episodes (:func:`evaluate`); the
+    score of a run is its mean return over its last :data:`FINAL_EVALS` evaluations (:func:`final_score`).
 
     :param eval_freq: steps (env steps online, gradient steps offline) between two evaluations
     :param eval_episodes: episodes per evaluation
-    :param final_evals: evaluations averaged into a run's score
     """
 
     eval_freq: int
     eval_episodes: int
-    final_evals: int = FINAL_EVALS
-
-    def callback(self, eval_env: Any, **kwargs: Any) -> Any:
-        """SB3's ``EvalCallback`` with this protocol (deterministic, silent, logs to a temporary folder)."""
-        from stable_baselines3.common.callbacks import EvalCallback
-
-        return EvalCallback(
-            eval_env,
-            eval_freq=self.eval_freq,
-            n_eval_episodes=self.eval_episodes,
-            deterministic=True,
-            verbose=0,
-            log_path=tempfile.mkdtemp(),
-            **kwargs,
-        )
-
-    def evaluate(self, model: Any, env: Any) -> tuple[float, float]:
-        """
-        One evaluation of this protocol by hand: mean and std of the deterministic return.
-
-        :param model: anything with SB3's ``predict``
-        :param env: the evaluation env (a gymnasium env or a VecEnv; its RNG goes on from one evaluation to the next)
-        :return: mean and std over ``eval_episodes`` episodes
-        """
-        return evaluate(model, env, self.eval_episodes)
 
     def learn_and_evaluate(
         self,
@@ -87,7 +66,7 @@ class EvalProtocol:
         timesteps, means, stds = [], [], []
         for done in range(self.eval_freq, total + 1, self.eval_freq):
             learn(self.eval_freq)
-            mean, std = self.evaluate(model, env)
+            mean, std = evaluate(model, env, self.eval_episodes)
             timesteps.append(done)
             means.append(mean)
             stds.append(std)
@@ -95,17 +74,13 @@ class EvalProtocol:
                 on_eval(done, mean, std)
         return timesteps, means, stds
 
-    def as_dict(self) -> dict[str, int]:
-        """The protocol's settings (``eval_freq``, ``eval_episodes``, ``final_evals``)."""
-        return dataclasses.asdict(self)
-
 
 def evaluate(model: Any, env: Any, n_episodes: int) -> tuple[float, float]:
     """
     Mean and std of the deterministic return over ``n_episodes`` (SB3's ``evaluate_policy``, with the state).
 
     :param model: anything with SB3's ``predict``
-    :param env: the evaluation env
+    :param env: the evaluation env (a gymnasium env or a VecEnv; its RNG goes on from one evaluation to the next)
     :param n_episodes: episodes to run
     :return: mean and std of the episode returns
     """
@@ -149,18 +124,6 @@ class RunResult:
         """
         return final_score(self.mean_returns, final_evals)
 
-    @classmethod
-    def from_callback(cls, callback: Any, **kwargs: Any) -> "RunResult":
-        """
-        The curve an ``EvalCallback`` recorded.
-
-        :param callback: SB3's ``EvalCallback`` after training
-        :param kwargs: the other fields of :class:`RunResult`
-        """
-        returns = np.asarray(callback.evaluations_results).mean(axis=1)
-        timesteps = [int(t) for t in callback.evaluations_timesteps]
-        return cls(timesteps=timesteps, mean_returns=[float(r) for r in returns], **kwargs)
-
     def to_json(self) -> dict[str, Any]:
         """The JSON form (a dict of the fields)."""
         return dataclasses.asdict(self)
@@ -171,23 +134,13 @@ class RunResult:
         The run of a JSON record written by :meth:`to_json`.
 
         :param record: the record
-        :raises ValueError: if it has keys that are not fields (an older schema: see ``benchmarks.convert_results``)
+        :raises ValueError: if it has keys that are not fields
         """
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(record) - names
         if unknown:
             raise ValueError(f"Not a RunResult record: unknown keys {sorted(unknown)} (expected {sorted(names)})")
         return cls(**record)
-
-
-def is_run_record(record: Any) -> bool:
-    """
-    Whether ``record`` is the JSON form of a :class:`RunResult`.
-
-    :param record: anything read from JSON
-    """
-    names = {f.name for f in dataclasses.fields(RunResult)}
-    return isinstance(record, dict) and set(record) == names
 
 
 def final_score(mean_returns: list[float] | np.ndarray, final_evals: int = FINAL_EVALS) -> float:
@@ -200,30 +153,6 @@ def final_score(mean_returns: list[float] | np.ndarray, final_evals: int = FINAL
     return float(np.mean(np.asarray(mean_returns)[-final_evals:]))
 
 
-def load_results(path: pathlib.Path) -> tuple[dict[str, RunResult], Any]:
-    """
-    The runs and the summary of a result file (empty when the file does not exist).
-
-    :param path: a result file in this schema (``python -m benchmarks.convert_results`` converts older ones)
-    :return: run key -> run, and the file's summary (None if it has none)
-    """
-    if not path.exists():
-        return {}, None
-    data = json.loads(path.read_text())
-    return {key: RunResult.from_json(record) for key, record in data["runs"].items()}, data.get("summary")
-
-
-def load_header(path: pathlib.Path) -> dict[str, Any]:
-    """
-    The other keys of a result file (the script's settings...), empty when the file does not exist.
-
-    :param path: a result file
-    """
-    if not path.exists():
-        return {}
-    return {key: value for key, value in json.loads(path.read_text()).items() if key not in ("summary", "runs")}
-
-
 def save_results(path: pathlib.Path, runs: dict[str, RunResult], summary: Any, **header: Any) -> None:
     """
     Write a result file (``header`` keys first, e.g. the script's settings); written whole, then renamed.
@@ -233,11 +162,73 @@ def save_results(path: pathlib.Path, runs: dict[str, RunResult], summary: Any, *
     :param summary: the script's summary of the runs
     :param header: other top-level keys
     """
+    write_json(path, {**header, "summary": summary, "runs": {key: run.to_json() for key, run in runs.items()}})
+
+
+def write_text(path: pathlib.Path, text: str) -> pathlib.Path:
+    """
+    Write ``text`` to ``path`` atomically: into a temporary file of the same folder, flushed to disk, then renamed
+    over ``path`` (a reader, or a run killed mid-write, sees the old file or the new one, never half of one).
+
+    :param path: the file (its folder is created)
+    :param text: the content
+    :return: ``path``
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = {**header, "summary": summary, "runs": {key: run.to_json() for key, run in runs.items()}}
-    temporary = path.with_suffix(path.suffix + ".tmp")
-    temporary.write_text(json.dumps(data, indent=1, default=str))
-    temporary.replace(path)
+    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(descriptor, "w") as file:
+            file.write(text)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        pathlib.Path(temporary).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_json(path: pathlib.Path, data: Any) -> pathlib.Path:
+    """
+    :func:`write_text` of ``data`` as JSON (indented; what JSON cannot hold, a path say, as its ``str``).
+
+    :param path: the JSON file
+    :param data: the content
+    """
+    return write_text(path, json.dumps(data, indent=1, default=str) + "\n")
+
+
+# The options that several scripts take, each under one name (and one meaning): name -> argparse keywords.
+OPTIONS: dict[str, dict[str, Any]] = {
+    "seeds": dict(nargs="+", type=int, help="seeds"),
+    "steps": dict(type=int, help="env steps per run"),
+    "eval_freq": dict(type=int, help="evaluate every N steps (env steps; gradient steps offline)"),
+    "eval_episodes": dict(type=int, help="deterministic episodes per evaluation"),
+    "final_evals": dict(type=int, help="a run's score averages its last evaluations"),
+    "threads": dict(type=int, help="torch threads"),
+    "device": dict(help="torch device (auto: cuda if available)"),
+    "reps": dict(type=int, help="bootstrap replications"),
+    "out": dict(type=pathlib.Path, help="where the results are written"),
+    "docs_page": dict(type=pathlib.Path, help="copy the table into this page, between the block's markers"),
+    "docs_block": dict(help="the block of --docs-page: <!-- NAME:start --> ... <!-- NAME:end -->"),
+}
+
+
+def arguments(description: str | None, required: tuple[str, ...] = (), **defaults: Any) -> argparse.ArgumentParser:
+    """
+    The argument parser of a benchmark script, with the shared options it names (:data:`OPTIONS`).
+
+    :param description: the script's docstring (shown by ``--help``)
+    :param required: shared options that the script requires (no default)
+    :param defaults: option name (``eval_freq`` for ``--eval-freq``) -> its default in this script
+    :return: the parser; the script adds its own options to it
+    """
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for name in required:
+        parser.add_argument("--" + name.replace("_", "-"), required=True, **OPTIONS[name])
+    for name, default in defaults.items():
+        parser.add_argument("--" + name.replace("_", "-"), default=default, **OPTIONS[name])
+    return parser
 
 
 def group_runs(runs: Iterable[RunResult]) -> dict[str, list[RunResult]]:
@@ -275,15 +266,20 @@ def seed_statistics(runs: list[RunResult], final_evals: int = FINAL_EVALS) -> di
     }
 
 
-def print_table(rows: list[dict[str, Any]], columns: list[str], title: str = "") -> None:
+def print_table(rows: list[dict[str, Any]], columns: list[str], title: str = "",
+                formats: dict[str, str] | None = None) -> None:
     """
-    Print rows as an aligned text table (numbers with one decimal).
+    Print rows as an aligned text table (numbers with one decimal unless ``formats`` says otherwise).
 
     :param rows: one dict per row
     :param columns: the keys to print, in order
     :param title: printed above the table
+    :param formats: column -> format spec of its floats (``".3f"``)
     """
-    cells = [[f"{row[c]:.1f}" if isinstance(row[c], float) else str(row[c]) for c in columns] for row in rows]
+    def text(column: str, value: Any) -> str:
+        return format(value, (formats or {}).get(column, ".1f")) if isinstance(value, float) else str(value)
+
+    cells = [[text(c, row[c]) for c in columns] for row in rows]
     widths = [max(len(c), *(len(r[i]) for r in cells)) for i, c in enumerate(columns)] if cells else [len(c) for c in columns]
     if title:
         print(f"\n{title}")
@@ -365,6 +361,55 @@ def iqm_intervals(cells: dict[str, np.ndarray], reps: int) -> dict[str, dict[str
 
     point, interval = interval_estimates({label: scores[:, None] for label, scores in cells.items()}, iqm_of_runs, reps)
     return {label: {"iqm": float(point[label][0]), "ci": [float(v) for v in interval[label][:, 0]]} for label in cells}
+
+
+def improvement_intervals(
+    scores: dict[str, dict[str, np.ndarray]], first: str, envs: list[str], reps: int
+) -> dict[str, dict[str, Any]]:
+    """
+    rliable's probability of improvement of ``first`` over each other label, on the envs they share, with its 95%
+    stratified bootstrap CI (:func:`interval_estimates`).
+
+    :param scores: label -> env -> the scores of the label's runs on it, one per seed
+    :param first: the label compared with the others
+    :param envs: the envs, in order
+    :param reps: bootstrap replications
+    :return: label -> ``{"value": P(first > label), "ci": [low, high]}`` (labels that share no env are left out)
+    """
+    pairs = {}
+    for label, cells in scores.items():
+        shared = [e for e in envs if e in cells and e in scores[first]]
+        if label != first and shared:
+            pairs[label] = (np.stack([scores[first][e] for e in shared], 1), np.stack([cells[e] for e in shared], 1))
+    if not pairs:
+        return {}
+    point, interval = interval_estimates(pairs, improvement_probability, reps)
+    return {label: {"value": float(point[label]), "ci": [float(v) for v in interval[label][:, 0]]} for label in pairs}
+
+
+def interval_text(estimate: dict[str, Any] | None, digits: int = 1) -> str:
+    """
+    A point estimate and its CI as a table cell, ``"-128.1 [-144.6, -107.9]"``; ``"—"`` when there is none.
+
+    :param estimate: ``{"iqm" or "value": float, "ci": [low, high]}``
+    :param digits: decimals
+    """
+    if estimate is None:
+        return "—"
+    value, (low, high) = estimate.get("iqm", estimate.get("value")), estimate["ci"]
+    return f"{value:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def markdown_table(header: str, columns: list[str], rows: list[list[str]]) -> str:
+    """
+    The one table writer: ``header``, a blank line, then a Markdown table.
+
+    :param header: the text above the table
+    :param columns: the column titles
+    :param rows: the cells of each row, as text
+    """
+    lines = [header, "", "| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows]) + "\n"
 
 
 def env_steps_per_second(runs: Iterable[RunResult]) -> float | None:

@@ -26,7 +26,6 @@ networks compiled (``nn.Module.compile``; SB3's train() is not written to be cap
 """
 
 import argparse
-import json
 import pathlib
 import statistics
 import sys
@@ -42,6 +41,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
+from benchmarks.protocol import arguments, print_table, write_json
 from benchmarks.image_buffer_memory import array_bytes  # the buffer's numpy bytes, counted in one place
 from sb3_epr import EPR
 from sb3_epr.common.buffers import HistoryReplayBuffer
@@ -61,14 +61,27 @@ def filled(model: BaseAlgorithm, steps: int = 600) -> BaseAlgorithm:
     return model
 
 
-def updates_per_second(model: BaseAlgorithm, n_updates: int) -> float:
-    if th.cuda.is_available() and model.device.type == "cuda":
+def sync(device: str) -> None:
+    """Wait for the GPU's queued work (so that it is timed); nothing on a CPU."""
+    if device == "cuda":
         th.cuda.synchronize()
+
+
+def updates_per_second(model: BaseAlgorithm, n_updates: int) -> float:
+    sync(model.device.type)
     start = time.perf_counter()
     model.train(n_updates, 256)
-    if th.cuda.is_available() and model.device.type == "cuda":
-        th.cuda.synchronize()
+    sync(model.device.type)
     return n_updates / (time.perf_counter() - start)
+
+
+def interleaved(first: BaseAlgorithm, second: BaseAlgorithm, rounds: int, n_updates: int) -> tuple[list[float], list[float]]:
+    """Updates/s of two models, measured round by round (the first, then the second, in each round)."""
+    first_rates, second_rates = [], []
+    for _ in range(rounds):
+        first_rates.append(updates_per_second(first, n_updates))
+        second_rates.append(updates_per_second(second, n_updates))
+    return first_rates, second_rates
 
 
 def equal_widths(device: str, rounds: int, n_updates: int) -> dict[str, Any]:
@@ -78,10 +91,7 @@ def equal_widths(device: str, rounds: int, n_updates: int) -> dict[str, Any]:
     )
     epr.train(5, 256)  # warm up
     sac.train(5, 256)
-    epr_rates, sac_rates = [], []
-    for _ in range(rounds):
-        epr_rates.append(updates_per_second(epr, n_updates))
-        sac_rates.append(updates_per_second(sac, n_updates))
+    epr_rates, sac_rates = interleaved(epr, sac, rounds, n_updates)
     ratios = [e / s for e, s in zip(epr_rates, sac_rates, strict=True)]
     return {
         "epr_updates_per_s": statistics.median(epr_rates),
@@ -120,12 +130,10 @@ def matmul_rate(calls: list[tuple[str, tuple[int, ...], tuple[int, ...]]], devic
     run()
     best = float("inf")
     for _ in range(repeats):
-        if device == "cuda":
-            th.cuda.synchronize()
+        sync(device)
         start = time.perf_counter()
         run()
-        if device == "cuda":
-            th.cuda.synchronize()
+        sync(device)
         best = min(best, time.perf_counter() - start)
     return {"matmul_flops": float(flops), "matmul_seconds": best, "matmul_gflops_per_s": flops / best / 1e9}
 
@@ -140,10 +148,7 @@ def paper_sizes(name: str, model: BaseAlgorithm, device: str, n_updates: int, re
     with recorder:
         model.train(1, 256)
     rate = matmul_rate(recorder.calls, device, repeats)
-    times = []
-    for _ in range(repeats):
-        times.append(1.0 / updates_per_second(model, n_updates))
-    update_seconds = min(times)
+    update_seconds = min(1.0 / updates_per_second(model, n_updates) for _ in range(repeats))
     achieved = update_flops / update_seconds / 1e9
     return {
         "model": name,
@@ -169,17 +174,12 @@ def buffer_bytes(env_id: str) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- compile_update (python -m benchmarks.speed --compile)
-def _sync(device: str) -> None:
-    if device == "cuda":
-        th.cuda.synchronize()
-
-
 def compile_seconds(model: EPR, eager_update_seconds: float) -> float:
     """Seconds of the first compiled train(1) call (tracing + inductor + one update) minus one eager update."""
-    _sync(str(model.device.type))
+    sync(model.device.type)
     start = time.perf_counter()
     model.train(1, 256)
-    _sync(str(model.device.type))
+    sync(model.device.type)
     if not model.update_is_compiled:
         raise RuntimeError("compile_update fell back to the eager step: nothing compiled to measure")
     return time.perf_counter() - start - eager_update_seconds
@@ -195,10 +195,7 @@ def compiled_updates(device: str, rounds: int, n_updates: int, sizes: dict[str, 
     eager_update = 1.0 / updates_per_second(eager, 2)
     compile_s = compile_seconds(compiled, eager_update)  # type: ignore[arg-type]
     compiled.train(2, 256)
-    eager_rates, compiled_rates = [], []
-    for _ in range(rounds):
-        eager_rates.append(updates_per_second(eager, n_updates))
-        compiled_rates.append(updates_per_second(compiled, n_updates))
+    eager_rates, compiled_rates = interleaved(eager, compiled, rounds, n_updates)
     ratios = [c / e for c, e in zip(compiled_rates, eager_rates, strict=True)]
     eager_ups, compiled_ups = statistics.median(eager_rates), statistics.median(compiled_rates)
     saved = 1.0 / eager_ups - 1.0 / compiled_ups
@@ -219,10 +216,7 @@ def compiled_updates(device: str, rounds: int, n_updates: int, sizes: dict[str, 
 def paper_fraction(eager: EPR, compiled: EPR, device: str, n_updates: int, repeats: int) -> dict[str, Any]:
     """The fraction of the matmul rate, eager and compiled: FLOPs counted on the eager update (the same math)."""
     row = paper_sizes("EPR eager (paper sizes)", eager, device, n_updates, repeats)
-    times = []
-    for _ in range(repeats):
-        times.append(1.0 / updates_per_second(compiled, n_updates))
-    compiled_seconds = min(times)
+    compiled_seconds = min(1.0 / updates_per_second(compiled, n_updates) for _ in range(repeats))
     achieved = row["update_gflop"] / compiled_seconds
     return {
         "eager": row,
@@ -316,21 +310,17 @@ def compile_main(args: argparse.Namespace) -> None:
         print("\nWhole loop (learn(), defaults, Pendulum-v1), env steps/s:", rates)
         print({k: round(v, 3) for k, v in loop.items() if k.startswith("epr_compiled_over") and not k.endswith("rounds")})
     result["load_average_at_end"] = os.getloadavg()
-    args.compile_out.parent.mkdir(parents=True, exist_ok=True)
-    args.compile_out.write_text(json.dumps(result, indent=1))
+    write_json(args.compile_out, result)
     print(f"\nwrote {args.compile_out}")
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is robust on a shared machine)")
+    parser = arguments(__doc__, device="cpu", threads=1, out=RESULTS / "speed.json")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--updates", type=int, default=100, help="updates per round at equal widths")
     parser.add_argument("--paper-updates", type=int, default=5, help="updates per timing at the paper's sizes")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-paper", action="store_true")
-    parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "speed.json")
     parser.add_argument("--compile", action="store_true", help="only the compile_update measurements")
     parser.add_argument("--skip-loop", action="store_true", help="with --compile: no whole-loop measurement")
     parser.add_argument("--skip-sac-compiled", action="store_true", help="with --compile: no SAC with compiled networks")
@@ -345,10 +335,8 @@ def main() -> None:
     result: dict[str, Any] = {"device": args.device, "torch_threads": th.get_num_threads(), "torch": th.__version__}
     result["equal_widths"] = equal_widths(args.device, args.rounds, args.updates)
     eq = result["equal_widths"]
-    print(f"\nEqual widths (Pendulum-v1, batch 256, {th.get_num_threads()} torch threads, {args.device})")
-    print(f"{'algorithm':12s} {'updates/s':>10s}")
-    print(f"{'EPR':12s} {eq['epr_updates_per_s']:10.1f}")
-    print(f"{'SAC':12s} {eq['sac_updates_per_s']:10.1f}")
+    rates = [{"algorithm": name, "updates/s": eq[f"{name.lower()}_updates_per_s"]} for name in ("EPR", "SAC")]
+    print_table(rates, ["algorithm", "updates/s"], f"Equal widths (Pendulum-v1, batch 256, {th.get_num_threads()} threads)")
     print(f"EPR / SAC per round: {[round(r, 3) for r in eq['ratios']]}, median {eq['ratio_median']:.3f}")
 
     if not args.skip_paper:
@@ -359,24 +347,15 @@ def main() -> None:
         sac = filled(SAC("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=args.device, **PAPER_SAC))
         rows.append(paper_sizes("SAC (critic 1024x3)", sac, args.device, args.paper_updates, args.repeats))
         result["paper_sizes"] = rows
-        print("\nPaper sizes: FLOPs of one update against the matmul rate at the same shapes")
-        print(f"{'model':22s} {'GFLOP':>7s} {'s/update':>9s} {'GFLOP/s':>8s} {'matmul GFLOP/s':>15s} {'fraction':>9s}")
-        for row in rows:
-            print(
-                f"{row['model']:22s} {row['update_gflop']:7.2f} {row['update_seconds']:9.3f} "
-                f"{row['achieved_gflops_per_s']:8.1f} {row['matmul_gflops_per_s']:15.1f} {row['fraction_of_matmul_rate']:9.2f}"
-            )
+        columns = ["model", "update_gflop", "update_seconds", "achieved_gflops_per_s", "matmul_gflops_per_s"]
+        formats = {"update_gflop": ".2f", "update_seconds": ".3f", "fraction_of_matmul_rate": ".2f"}
+        title = "Paper sizes: FLOPs of one update against the matmul rate at the same shapes"
+        print_table(rows, [*columns, "fraction_of_matmul_rate"], title, formats)
 
     result["buffer_bytes_per_step"] = [buffer_bytes("Pendulum-v1"), buffer_bytes("HalfCheetah-v5")]
-    print("\nReplay buffer bytes per stored step")
-    print(f"{'env':16s} {'SB3 ReplayBuffer':>17s} {'History L=1':>12s} {'History L=8':>12s} {'ratio L=8':>10s}")
-    for row in result["buffer_bytes_per_step"]:
-        print(
-            f"{row['env']:16s} {row['sb3_replay_buffer']:17.1f} {row['history_L1']:12.1f} {row['history_L8']:12.1f} "
-            f"{row['ratio_L8']:10.3f}"
-        )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    columns = ["env", "sb3_replay_buffer", "history_L1", "history_L8", "ratio_L8"]
+    print_table(result["buffer_bytes_per_step"], columns, "Replay buffer bytes per stored step", {"ratio_L8": ".3f"})
+    write_json(args.out, result)
     print(f"\nwrote {args.out}")
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from benchmarks import compare
-from benchmarks.protocol import RunResult, final_score
+from benchmarks.protocol import RunResult, final_score, improvement_probability, iqm
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -21,7 +21,7 @@ def test_grid_skips_mdp_envs_for_pomdp_only_algos():
     runs = compare.grid(list(compare.ALGOS), ["Pendulum-v1", "PendulumNoVel-v1", "DMC-walker-run-pomdp-v0"], [0, 1])
     assert ("sac_history", "Pendulum-v1", 0) not in runs and ("recurrent_ppo", "Pendulum-v1", 1) not in runs
     assert ("recurrent_ppo", "PendulumNoVel-v1", 1) in runs and ("sac_history", "DMC-walker-run-pomdp-v0", 0) in runs
-    assert len(runs) == 2 * (4 + 9 + 9)
+    assert len(runs) == 2 * (8 + 14 + 14)
     # every algorithm's config is a real file, and every run's arguments name it with the same eval protocol
     spec = dict(algo="tqc", env="Pendulum-v1", seed=3, steps=10, eval_freq=5, eval_episodes=2, epr_config="x.yml")
     arguments = compare.zoo_arguments({**spec, "threads": 1, "device": "cpu"}, "logs")
@@ -63,14 +63,14 @@ def test_numpy_statistics_match_rliable():
     rng = np.random.default_rng(0)
     for runs, tasks in ((1, 1), (2, 1), (3, 1), (4, 2), (5, 3), (7, 1), (10, 4)):
         scores = rng.normal(size=(runs, tasks))
-        assert compare.iqm(scores) == pytest.approx(metrics.aggregate_iqm(scores))
+        assert iqm(scores) == pytest.approx(metrics.aggregate_iqm(scores))
         x = rng.integers(0, 3, size=(runs, tasks)).astype(float)  # ties included
         y = rng.integers(0, 3, size=(runs + 1, tasks)).astype(float)
-        assert compare.improvement_probability(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
-        assert compare.improvement_probability(x, x) == pytest.approx(0.5)
+        assert improvement_probability(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
+        assert improvement_probability(x, x) == pytest.approx(0.5)
     curves = rng.normal(size=(5, 1, 11))  # (runs, tasks, evaluations): the IQM at every evaluation in one call
     expected = [metrics.aggregate_iqm(curves[..., t]) for t in range(11)]
-    np.testing.assert_allclose(compare.iqm(curves.reshape(-1, 11), axis=0), expected)
+    np.testing.assert_allclose(iqm(curves.reshape(-1, 11), axis=0), expected)
 
 
 def test_docs_page_blocks_are_replaced_one_at_a_time(tmp_path):
@@ -89,13 +89,14 @@ def test_docs_page_blocks_are_replaced_one_at_a_time(tmp_path):
 
 def test_two_run_grid_on_local_ray(tmp_path):
     readme = tmp_path / "README.md"
-    readme.write_text(f"# title\n\n{compare.README_START}\nold\n{compare.README_END}\n\nafter\n")
+    start, end = compare.block_markers("compare")
+    readme.write_text(f"# title\n\n{start}\nold\n{end}\n\nafter\n")
     out = tmp_path / "grid"
     command = [
         sys.executable, "-m", "benchmarks.compare", "--algos", "epr", "sac", "--envs", "Pendulum-v1",
         "--seeds", "0", "--steps", "200", "--eval-freq", "100", "--eval-episodes", "1", "--final-evals", "1",
         "--params", "learning_starts:50", "batch_size:32", "--num-cpus", "2", "--reps", "100", "--out", str(out),
-        "--readme", str(readme),
+        "--docs-page", str(readme),
     ]  # fmt: skip
     env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}  # a local instance
     env["OMP_NUM_THREADS"] = "1"
@@ -127,7 +128,7 @@ def test_two_run_grid_on_local_ray(tmp_path):
         data = (out / name).read_bytes()
         assert data[:8] == PNG_MAGIC and len(data) > 2000, name
     text = readme.read_text()
-    assert "old" not in text and rows[0] in text and text.endswith(f"{compare.README_END}\n\nafter\n")
+    assert "old" not in text and rows[0] in text and text.endswith(f"{end}\n\nafter\n")
 
     # resume: nothing is recomputed, the stored runs are reused as they are
     stored = {p.name: p.read_text() for p in (out / "runs").glob("*.json")}
@@ -148,3 +149,17 @@ def test_two_run_grid_on_local_ray(tmp_path):
     partial_table = (out / "compare.md").read_text()
     assert "Unfinished grid: 2 of its 4 runs are stored" in partial_table
     assert "| EPR | — |" in partial_table and "| SAC | — |" in partial_table  # no cell has both seeds
+
+
+def test_named_configuration_and_its_overrides():
+    """--config NAME sets the grid's settings; options given with it win; an algorithm's own params come first."""
+    args = compare.parse_args(["--config", "pomdp_learning", "--seeds", "0"])
+    assert args.seeds == [0] and args.envs == ["HopperNoVel-v5"] and args.params == ["learning_starts:5000"]
+    assert args.out == compare.RESULTS / "pomdp_learning"
+    assert compare.parse_args([]).envs == ["Pendulum-v1", "PendulumNoVel-v1"]  # no configuration: the defaults
+    params = ["critic_trains_encoder:False", "batch_size:8"]
+    spec = dict(algo="epr_detached", env="Pendulum-v1", seed=0, steps=10, eval_freq=5, eval_episodes=1,
+                epr_config="e.yml", params=params, threads=1, device="cpu")  # fmt: skip
+    arguments = compare.zoo_arguments(spec, "logs")
+    assert arguments[arguments.index("--conf-file") + 1] == "e.yml"  # EPR's ablations follow --epr-config
+    assert arguments[-3:] == ["-params", "critic_trains_encoder:False", "batch_size:8"]
