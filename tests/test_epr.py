@@ -60,7 +60,7 @@ def test_vec_normalize(small_kwargs):
     model = EPR("MlpPolicy", env, history_length=2, seed=0, **small_kwargs)
     model.learn(200)
     # the buffer holds raw observations; samples are normalised with the running statistics
-    raw = model.replay_buffer.observations["obs"][:200, 0]
+    raw = model.replay_buffer.observations[:200, 0]
     assert np.abs(raw).max() > 1.5  # Pendulum's angular velocity, unnormalised
     sample = model.replay_buffer.sample(64, env=env)
     obs = sample.observations[sample.history_mask.bool()]

@@ -198,10 +198,10 @@ def test_buffer_stores_each_frame_once_as_uint8(setup, small_kwargs):
     options = dict(buffer_size=capacity, optimize_memory_usage=True, learning_starts=n_steps)
     model = make_model(setup, small_kwargs, history_length=4, env=env, **options)
     buffer = model.replay_buffer
-    frames = buffer.observations["image" if setup == "multi_input" else "obs"]
+    frames = buffer.observations["image"] if setup == "multi_input" else buffer.observations
     assert frames.dtype == np.uint8
     assert frames.shape == (capacity, 1, 3, SIZE, SIZE)
-    assert buffer.next_observations == {}  # o_{t+1} is read from the next slot, not stored twice
+    assert buffer.next_observations in ({}, None)  # o_{t+1} is read from the next slot, not stored twice
     assert frames.nbytes == capacity * 3 * SIZE * SIZE
     buffer_class = type(buffer)
     single = buffer_class(

@@ -140,8 +140,8 @@ def test_windows_identical_to_online_from_saved_buffer_dict_and_npz(small_kwargs
     n = buffer.size()
     dones, timeouts = buffer.dones[:n, 0], buffer.timeouts[:n, 0]
     arrays = dict(
-        observations=buffer.observations["obs"][:n, 0],
-        next_observations=buffer.next_observations["obs"][:n, 0],
+        observations=buffer.observations[:n, 0],
+        next_observations=buffer.next_observations[:n, 0],
         actions=online.policy.unscale_action(buffer.actions[:n, 0]),
         rewards=buffer.rewards[:n, 0],
         terminations=dones & ~timeouts,
@@ -232,9 +232,9 @@ def test_d4rl_layout_pairs_next_rows_and_drops_cut_transitions(capsys):
     kept = np.array([0, 1, 2, 3, 5, 6, 7, 8])  # row 4 (time-out) has no successor in its episode
     assert buffer.size() == len(kept)
     np.testing.assert_array_equal(buffer.rewards[: len(kept), 0], data["rewards"][kept])
-    np.testing.assert_array_equal(buffer.observations["obs"][: len(kept), 0], data["observations"][kept])
+    np.testing.assert_array_equal(buffer.observations[: len(kept), 0], data["observations"][kept])
     next_rows = np.array([1, 2, 3, 4, 6, 7, 8, 8])  # the next row; the final terminal pairs with itself
-    np.testing.assert_array_equal(buffer.next_observations["obs"][: len(kept), 0], data["observations"][next_rows])
+    np.testing.assert_array_equal(buffer.next_observations[: len(kept), 0], data["observations"][next_rows])
     np.testing.assert_array_equal(buffer.episode_steps[: len(kept), 0], [0, 1, 2, 3, 0, 1, 2, 3])
     samples = _all_windows(buffer)
     np.testing.assert_array_equal(samples.dones[:, 0].numpy(), [0, 0, 0, 0, 0, 0, 0, 1])

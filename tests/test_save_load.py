@@ -51,7 +51,7 @@ def test_replay_buffer_round_trip_and_resume(small_kwargs, tmp_path):
     loaded = EPR.load(tmp_path / "model", env=gym.make("Pendulum-v1"))
     loaded.load_replay_buffer(tmp_path / "buffer")
     assert loaded.replay_buffer.size() == 300
-    np.testing.assert_array_equal(loaded.replay_buffer.observations["obs"], model.replay_buffer.observations["obs"])
+    np.testing.assert_array_equal(loaded.replay_buffer.observations, model.replay_buffer.observations)
     assert loaded.replay_buffer._final_observations.keys() == model.replay_buffer._final_observations.keys()
     np.random.seed(0)
     a = model.replay_buffer.sample(64)

@@ -53,14 +53,34 @@ class HistoryReplayBufferSamples(NamedTuple):
     rewards: th.Tensor
 
 
-def _check_finite(name: str, value: np.ndarray) -> None:
-    """Raise a clear error when data coming from an environment holds NaN or inf."""
-    if np.issubdtype(value.dtype, np.floating) and not np.all(np.isfinite(value)):
-        bad_envs = np.unique(np.argwhere(~np.isfinite(value))[:, 0]).tolist()
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def check_env_values(name: str, value: np.ndarray) -> None:
+    """
+    Raise a clear ``ValueError`` when values coming from an environment hold NaN or inf, or finite values beyond
+    float32's range (the networks compute in float32, where they would become inf).
+
+    :param name: what the values are (named in the message), e.g. ``"observation 'obs'"``
+    :param value: the values of all envs, ``(n_envs, ...)``
+    """
+    value = np.asarray(value)
+    if not np.issubdtype(value.dtype, np.floating):
+        return
+    if not np.all(np.isfinite(value)):
+        bad_envs = np.unique(np.argwhere(~np.isfinite(value.reshape(len(value), -1)))[:, 0]).tolist()
         raise ValueError(
             f"The {name} from env index {bad_envs} contains NaN or inf. EPR refuses to store it, because it would "
             "turn the encoders and the critic into NaN. Find the source with "
             "stable_baselines3.common.vec_env.VecCheckNan, or clip/clean the values in a wrapper."
+        )
+    if value.dtype.itemsize > 4 and value.size and float(np.max(np.abs(value))) > _FLOAT32_MAX:
+        too_big = np.abs(value.reshape(len(value), -1)) > _FLOAT32_MAX
+        bad_envs = np.unique(np.argwhere(too_big)[:, 0]).tolist()
+        raise ValueError(
+            f"The {name} from env index {bad_envs} holds values beyond float32's range (|x| > {_FLOAT32_MAX:.3g}), "
+            "which become inf in the networks and in the float32 buffers. Scale or clip them in a wrapper "
+            "(e.g. gymnasium.wrappers.TransformObservation, or VecNormalize)."
         )
 
 
@@ -69,7 +89,9 @@ class HistoryReplayBuffer(ReplayBuffer):
     Replay buffer storing every step once and building history windows of length L at sample time.
 
     It is a drop-in replacement of SB3's ``ReplayBuffer`` (it subclasses it, so ``save_replay_buffer`` and
-    ``load_replay_buffer`` work), with the same constructor plus ``history_length``.
+    ``load_replay_buffer`` work), with the same constructor plus ``history_length``, and the same storage layout:
+    ``observations`` (and ``next_observations``, unless ``optimize_memory_usage``) are arrays of shape
+    ``(buffer_size, n_envs, *obs_shape)`` for Box, Discrete, ... spaces, and dicts of such for Dict spaces.
 
     :param buffer_size: Max number of elements in the buffer
     :param observation_space: Observation space
@@ -84,8 +106,8 @@ class HistoryReplayBuffer(ReplayBuffer):
     :param history_length: L, the number of observations in a window (L = 1 is the plain MDP case)
     """
 
-    observations: ObsArrays  # type: ignore[assignment]
-    next_observations: ObsArrays  # type: ignore[assignment]
+    observations: np.ndarray | ObsArrays  # type: ignore[assignment]
+    next_observations: np.ndarray | ObsArrays | None  # type: ignore[assignment]
     dones: np.ndarray
     timeouts: np.ndarray
 
@@ -102,13 +124,14 @@ class HistoryReplayBuffer(ReplayBuffer):
     ):
         if int(history_length) < 1:
             raise ValueError(f"history_length must be >= 1 (1 is the MDP case), got {history_length}")
-        if int(buffer_size) < 2:
-            raise ValueError(f"buffer_size must be >= 2, got {buffer_size}")
+        if isinstance(buffer_size, bool) or not isinstance(buffer_size, int | np.integer) or buffer_size < 1:
+            raise ValueError(f"buffer_size must be a positive integer, got {buffer_size!r}")
         if not isinstance(action_space, spaces.Box):
             raise TypeError(f"HistoryReplayBuffer needs a Box action space, got {action_space}")
         # Skip ReplayBuffer.__init__: it allocates per-step arrays of its own layout
         super(ReplayBuffer, self).__init__(buffer_size, observation_space, action_space, device, n_envs=n_envs)
-        self.buffer_size = max(buffer_size // n_envs, 2)
+        # As SB3: buffer_size // n_envs slots per env, at least 1 (2 when optimizing: o_{t+1} lives in the next slot)
+        self.buffer_size = max(buffer_size // n_envs, 2 if optimize_memory_usage else 1)
         self.history_length = int(history_length)
         self.optimize_memory_usage = optimize_memory_usage
         self.handle_timeout_termination = handle_timeout_termination
@@ -123,8 +146,14 @@ class HistoryReplayBuffer(ReplayBuffer):
             dtype = self._obs_spaces[key].dtype
             return np.zeros((self.buffer_size, self.n_envs, *self._obs_shapes[key]), dtype=dtype)  # type: ignore[misc]
 
-        self.observations = {key: alloc(key) for key in self._obs_spaces}
-        self.next_observations = {} if optimize_memory_usage else {key: alloc(key) for key in self._obs_spaces}
+        observations = {key: alloc(key) for key in self._obs_spaces}
+        next_observations = {} if optimize_memory_usage else {key: alloc(key) for key in self._obs_spaces}
+        # SB3's layout: a dict for Dict spaces, an array otherwise (and no next observations when optimizing)
+        if self.is_dict:
+            self.observations, self.next_observations = observations, next_observations
+        else:
+            self.observations = observations[_BOX_KEY]
+            self.next_observations = next_observations.get(_BOX_KEY)
         # Final observations of the episodes, kept aside when optimize_memory_usage=True: {(pos, env): obs}
         self._final_observations: dict[tuple[int, int], dict[str, np.ndarray]] = {}
 
@@ -138,6 +167,26 @@ class HistoryReplayBuffer(ReplayBuffer):
         self.episode_steps = np.zeros((self.buffer_size, self.n_envs), dtype=np.uint16)
         self._current_episode_step = np.zeros(self.n_envs, dtype=np.int64)
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickle; a buffer pickled when Box observations were stored as ``{"obs": array}`` gets SB3's layout."""
+        if not state.get("is_dict", False):
+            for name in ("observations", "next_observations"):
+                if isinstance(state.get(name), dict):
+                    state[name] = state[name].get(_BOX_KEY)
+        self.__dict__.update(state)
+
+    def _obs_store(self) -> ObsArrays:
+        """The stored observations as a dict of arrays (views of ``observations``), the same for every space."""
+        if isinstance(self.observations, dict):
+            return self.observations
+        return {_BOX_KEY: self.observations}
+
+    def _next_obs_store(self) -> ObsArrays:
+        """The stored next observations as a dict of arrays (empty when ``optimize_memory_usage``)."""
+        if isinstance(self.next_observations, dict):
+            return self.next_observations
+        return {} if self.next_observations is None else {_BOX_KEY: self.next_observations}
+
     # ------------------------------------------------------------------ writing
     def _as_arrays(self, obs: np.ndarray | dict[str, np.ndarray]) -> ObsArrays:
         if self.is_dict:
@@ -149,6 +198,27 @@ class HistoryReplayBuffer(ReplayBuffer):
         """Mark the next stored step of every env as the first of an episode (call it after ``env.reset()``)."""
         self._current_episode_step[:] = 0
 
+    def truncate_episodes(self) -> None:
+        """
+        End the episode of every env at the last stored step, as a truncation (not a termination: its target still
+        bootstraps from its next observation), and start new episodes with the next stored step. Call it before
+        the envs are reset between two runs (``learn()`` does). With ``optimize_memory_usage`` the next observation
+        of that step is kept aside first, as at the end of any episode, so the first step of the new episode does
+        not overwrite it: the mode stays exact across runs, saves and resumes.
+        """
+        self.start_new_episodes()
+        if not self.full and self.pos == 0:
+            return
+        last = (self.pos - 1) % self.buffer_size
+        for env_idx in np.flatnonzero(~self.dones[last]):
+            if self.optimize_memory_usage:
+                slot = (last + 1) % self.buffer_size
+                self._final_observations[(last, int(env_idx))] = {
+                    key: array[slot, env_idx].copy() for key, array in self._obs_store().items()
+                }
+            self.dones[last, env_idx] = True
+            self.timeouts[last, env_idx] = True
+
     def add(  # type: ignore[override]
         self,
         obs: np.ndarray | dict[str, np.ndarray],
@@ -159,21 +229,23 @@ class HistoryReplayBuffer(ReplayBuffer):
         infos: list[dict[str, Any]],
     ) -> None:
         obs_arrays, next_arrays = self._as_arrays(obs), self._as_arrays(next_obs)
-        reward = np.asarray(reward, dtype=np.float32).reshape(self.n_envs)
+        reward = np.asarray(reward).reshape(self.n_envs)
         for key in obs_arrays:
-            _check_finite(f"observation '{key}'", obs_arrays[key])
-            _check_finite(f"next observation '{key}'", next_arrays[key])
-        _check_finite("reward", reward)
+            check_env_values(f"observation '{key}'", obs_arrays[key])
+            check_env_values(f"next observation '{key}'", next_arrays[key])
+        check_env_values("reward", reward)
+        reward = reward.astype(np.float32)
         done = np.asarray(done, dtype=bool).reshape(self.n_envs)
 
         pos = self.pos
+        observations, next_observations = self._obs_store(), self._next_obs_store()
         for key in obs_arrays:
-            self.observations[key][pos] = obs_arrays[key]
+            observations[key][pos] = obs_arrays[key]
             if self.optimize_memory_usage:
                 # o_{t+1} goes in the next slot; it is overwritten by the next add (same value unless the episode ended)
-                self.observations[key][(pos + 1) % self.buffer_size] = next_arrays[key]
+                observations[key][(pos + 1) % self.buffer_size] = next_arrays[key]
             else:
-                self.next_observations[key][pos] = next_arrays[key]
+                next_observations[key][pos] = next_arrays[key]
         if self.optimize_memory_usage:
             for env_idx in range(self.n_envs):
                 self._final_observations.pop((pos, env_idx), None)
@@ -185,6 +257,8 @@ class HistoryReplayBuffer(ReplayBuffer):
         self.dones[pos] = done
         if self.handle_timeout_termination:
             self.timeouts[pos] = [info.get("TimeLimit.truncated", False) for info in infos]
+        else:
+            self.timeouts[pos] = False  # (a cut by truncate_episodes() may have set it)
         self.episode_steps[pos] = np.minimum(self._current_episode_step, _MAX_EPISODE_STEP)
         self._current_episode_step = np.where(done, 0, self._current_episode_step + 1)
 
@@ -227,9 +301,9 @@ class HistoryReplayBuffer(ReplayBuffer):
         for key in obs_arrays:
             if len(obs_arrays[key]) != n_steps or len(next_arrays[key]) != n_steps:
                 raise ValueError(f"observations '{key}' must have one row per action ({n_steps})")
-            _check_finite(f"observation '{key}'", obs_arrays[key])
-            _check_finite(f"next observation '{key}'", next_arrays[key])
-        _check_finite("reward", rewards)
+            check_env_values(f"observation '{key}'", obs_arrays[key])
+            check_env_values(f"next observation '{key}'", next_arrays[key])
+        check_env_values("reward", rewards)
         dones = terminations | truncations
         # Index of each step inside its episode, the first episode continuing the current one
         index = np.arange(n_steps)
@@ -242,12 +316,13 @@ class HistoryReplayBuffer(ReplayBuffer):
         timeouts = truncations & ~terminations
 
         done_so_far = 0
+        observations, next_observations = self._obs_store(), self._next_obs_store()
         while done_so_far < n_steps:  # contiguous chunks up to the end of the ring
             count = min(n_steps - done_so_far, self.buffer_size - self.pos)
             rows, slots = slice(done_so_far, done_so_far + count), slice(self.pos, self.pos + count)
             for key in obs_arrays:
-                self.observations[key][slots, 0] = obs_arrays[key][rows]
-                self.next_observations[key][slots, 0] = next_arrays[key][rows]
+                observations[key][slots, 0] = obs_arrays[key][rows]
+                next_observations[key][slots, 0] = next_arrays[key][rows]
             self.actions[slots, 0] = actions[rows]
             self.rewards[slots, 0] = rewards[rows]
             self.dones[slots, 0] = dones[rows]
@@ -312,7 +387,7 @@ class HistoryReplayBuffer(ReplayBuffer):
     def _gather_obs(
         self, positions: np.ndarray, env_inds: np.ndarray, mask: np.ndarray, env: VecNormalize | None
     ) -> ObsArrays:
-        gathered = {key: array[positions, env_inds[:, None]] for key, array in self.observations.items()}
+        gathered = {key: array[positions, env_inds[:, None]] for key, array in self._obs_store().items()}
         # All the keys at once: VecNormalize.normalize_obs of a Dict space reads every key it normalizes
         out = self._normalize_obs_arrays(gathered, env)
         for values in out.values():
@@ -321,9 +396,9 @@ class HistoryReplayBuffer(ReplayBuffer):
 
     def _next_obs(self, batch_inds: np.ndarray, env_inds: np.ndarray) -> ObsArrays:
         if not self.optimize_memory_usage:
-            return {key: array[batch_inds, env_inds] for key, array in self.next_observations.items()}
+            return {key: array[batch_inds, env_inds] for key, array in self._next_obs_store().items()}
         next_inds = (batch_inds + 1) % self.buffer_size
-        out = {key: array[next_inds, env_inds].copy() for key, array in self.observations.items()}
+        out = {key: array[next_inds, env_inds].copy() for key, array in self._obs_store().items()}
         for row in np.flatnonzero(self.dones[batch_inds, env_inds]):
             final = self._final_observations[(int(batch_inds[row]), int(env_inds[row]))]
             for key in out:
@@ -433,7 +508,7 @@ class HistoryReplayBuffer(ReplayBuffer):
         """
         batch_inds = self._sample_positions(n_observations)
         env_inds = np.random.randint(0, self.n_envs, size=n_observations)
-        obs = {key: array[batch_inds, env_inds] for key, array in self.observations.items()}
+        obs = {key: array[batch_inds, env_inds] for key, array in self._obs_store().items()}
         return self._to_obs_tensor(self._normalize_obs_arrays(obs, env))
 
 

@@ -68,9 +68,11 @@ class HistoryWindow:
             return list(self.observations.items())
         return [(None, self.observations)]
 
-    @staticmethod
-    def _pick(obs: ObsLike, key: str | None) -> np.ndarray:
-        return np.asarray(obs[key] if key is not None else obs)  # type: ignore[index]
+    def _pick(self, obs: ObsLike, key: str | None, window: np.ndarray) -> np.ndarray:
+        """The observations of all envs for one key, shaped like a step of ``window``: ``(n_envs, *obs_shape)``
+        (a Discrete observation arrives as ``(n_envs,)`` and is stored as ``(n_envs, 1)``)."""
+        value = np.asarray(obs[key] if key is not None else obs)  # type: ignore[index]
+        return value.reshape((self.n_envs, *window.shape[2:]))
 
     def reset(self, first_obs: ObsLike, env_mask: np.ndarray | None = None) -> None:
         """
@@ -82,7 +84,7 @@ class HistoryWindow:
         envs = np.ones(self.n_envs, dtype=bool) if env_mask is None else np.asarray(env_mask, dtype=bool)
         for key, window in self._obs_items():
             window[envs] = 0
-            window[envs, -1] = self._pick(first_obs, key)[envs]
+            window[envs, -1] = self._pick(first_obs, key, window)[envs]
         self.history_actions[envs] = 0.0
         self.history_mask[envs] = 0.0
         self.history_mask[envs, -1] = 1.0
@@ -97,7 +99,7 @@ class HistoryWindow:
         """
         for key, window in self._obs_items():
             window[:, :-1] = window[:, 1:]
-            window[:, -1] = self._pick(new_obs, key)
+            window[:, -1] = self._pick(new_obs, key, window)
         if self.history_length > 1:
             self.history_actions[:, :-1] = self.history_actions[:, 1:]
             self.history_actions[:, -1] = np.asarray(actions).reshape(self.n_envs, -1)

@@ -51,7 +51,12 @@ from sb3_epr.common.compiled_update import (
     compile_kwargs,
     lerp_polyak,
 )
-from sb3_epr.common.buffers import DictHistoryReplayBuffer, HistoryReplayBuffer, HistoryReplayBufferSamples
+from sb3_epr.common.buffers import (
+    DictHistoryReplayBuffer,
+    HistoryReplayBuffer,
+    HistoryReplayBufferSamples,
+    check_env_values,
+)
 from sb3_epr.common.history import HistoryState, HistoryWindow
 from sb3_epr.epr.policies import (
     CnnPolicy,
@@ -153,6 +158,58 @@ class _TrainLogs:
             bonuses = th.cat(self.bonuses)
             logger.record("train/bonus_mean", bonuses.mean().item())
             logger.record("train/bonus_max", bonuses.max().item())
+
+
+class _LastFiniteState:
+    """
+    A copy of the tensors that a ``train()`` call changes (parameters, buffers, optimizer states), taken before the
+    call, so that the call can be undone in place when it turns them non-finite (the compiled step keeps working
+    on the same tensors). It holds one preallocated copy, refreshed with one ``_foreach_copy_`` per call.
+
+    :param tensors: the tensors to keep (parameters, buffers, ``log_ent_coef``)
+    :param optimizers: the optimizers whose state to keep (a state created during the call is dropped on restore)
+    """
+
+    def __init__(self, tensors: list[th.Tensor], optimizers: list[th.optim.Optimizer]):
+        self.optimizers = optimizers
+        self.sources: list[th.Tensor] = []
+        self.copies: list[th.Tensor] = []
+        self.known_states: list[set[int]] = []
+        self.capture(tensors)
+
+    def capture(self, tensors: list[th.Tensor]) -> None:
+        """Copy ``tensors`` and the optimizers' current states (reusing the copies of the previous capture)."""
+        self.known_states = [{id(param) for param in optimizer.state} for optimizer in self.optimizers]
+        states = [
+            value
+            for optimizer in self.optimizers
+            for state in optimizer.state.values()
+            for value in state.values()
+            if isinstance(value, th.Tensor)
+        ]
+        sources = [tensor.detach() for tensor in [*tensors, *states]]
+        same = len(sources) == len(self.sources) and all(a is b for a, b in zip(sources, self.sources, strict=True))
+        if not same:
+            self.sources = sources
+            self.copies = [source.clone() for source in sources]
+            return
+        with th.no_grad():
+            th._foreach_copy_(self.copies, self.sources)
+
+    def all_finite(self, extra: list[th.Tensor]) -> bool:
+        """Whether ``extra`` (e.g. the losses) and every kept floating tensor are finite: one host read."""
+        floating = [source for source in self.sources if source.is_floating_point()]
+        norms = [th.stack(th._foreach_norm(floating))] if floating else []
+        values = [value.detach().reshape(-1).float() for value in [*extra, *norms]]
+        return bool(th.isfinite(th.cat(values)).all()) if values else True
+
+    def restore(self) -> None:
+        """Put the copied values back in place, and drop the optimizer states created since the capture."""
+        with th.no_grad():
+            th._foreach_copy_(self.sources, self.copies)
+        for optimizer, known in zip(self.optimizers, self.known_states, strict=True):
+            for param in [param for param in optimizer.state if id(param) not in known]:
+                del optimizer.state[param]
 
 
 class _Identity:
@@ -398,6 +455,15 @@ class EPR(OffPolicyAlgorithm):
             tau=tau,
             random_action_prob=random_action_prob,
             target_update_interval=target_update_interval,
+            gamma=gamma,
+            energy_lambda=energy_lambda,
+            learning_rate=learning_rate,
+            model_learning_rate=model_learning_rate,
+            ent_coef=ent_coef,
+            target_entropy=target_entropy,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            learning_starts=learning_starts,
         )
         super().__init__(
             policy,
@@ -465,17 +531,26 @@ class EPR(OffPolicyAlgorithm):
             raise ValueError("compile_update does not support use_sde=True (gSDE); use the eager step")
         self.compile_update = compile_update
         self._compiled_update: CompiledUpdate | None = None  # built at the first train() call
+        self._last_finite_state: _LastFiniteState | None = None  # the state before the current train() call
 
         if _init_setup_model:
             self._setup_model()
 
     # ------------------------------------------------------------------ checks
     @staticmethod
-    def _check_arguments(**values: Any) -> None:
+    def _check_arguments(**values: Any) -> None:  # noqa: C901
+        """Refuse, naming the argument and the expected range, what would fail later or train into NaN."""
+
+        def is_int(value: Any) -> bool:
+            return not isinstance(value, bool) and isinstance(value, int | np.integer)
+
+        def is_number(value: Any) -> bool:
+            return not isinstance(value, bool) and isinstance(value, int | float | np.integer | np.floating)
+
         positive_ints = ("history_length", "embedding_dim", "n_random_features", "buffer_size", "batch_size")
         for name in positive_ints:
             value = values[name]
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            if not is_int(value) or value < 1:
                 extra = " (1 is the MDP case)" if name == "history_length" else ""
                 raise ValueError(f"{name} must be a positive integer{extra}, got {value!r}")
         if int(values["representation_updates"]) < 1:
@@ -484,13 +559,66 @@ class EPR(OffPolicyAlgorithm):
             raise ValueError(f"n_extra_negatives must be >= 0, got {values['n_extra_negatives']!r}")
         if int(values["target_update_interval"]) < 1:
             raise ValueError(f"target_update_interval must be >= 1, got {values['target_update_interval']!r}")
+        if not is_int(values["learning_starts"]) or values["learning_starts"] < 0:
+            raise ValueError(f"learning_starts must be an integer >= 0, got {values['learning_starts']!r}")
+        if not is_int(values["gradient_steps"]) or values["gradient_steps"] < -1:
+            raise ValueError(
+                f"gradient_steps must be an integer >= 0, or -1 (as many as env steps collected), got "
+                f"{values['gradient_steps']!r}"
+            )
+        train_freq = values["train_freq"]
+        frequency, unit = train_freq if isinstance(train_freq, tuple) and len(train_freq) == 2 else (train_freq, "step")
+        if not is_int(frequency) or frequency < 1 or unit not in ("step", "episode"):
+            raise ValueError(
+                f"train_freq must be a positive integer or a tuple (positive integer, 'step' or 'episode'), got "
+                f"{train_freq!r}"
+            )
+        finite = ("normalization_coef", "energy_lambda", "gamma", "tau", "model_tau", "random_action_prob")
+        for name in finite:
+            if not is_number(values[name]) or not np.isfinite(values[name]):
+                raise ValueError(f"{name} must be a finite number, got {values[name]!r}")
         if values["normalization_coef"] < 0:
             raise ValueError(f"normalization_coef (alpha) must be >= 0, got {values['normalization_coef']!r}")
-        for name in ("tau", "model_tau"):
-            if not 0.0 < values[name] <= 1.0:
-                raise ValueError(f"{name} must be in (0, 1], got {values[name]!r}")
+        if not 0.0 <= values["gamma"] <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {values['gamma']!r}")
+        if not 0.0 <= values["tau"] <= 1.0:
+            raise ValueError(f"tau must be in [0, 1] (0: the target critic heads never move), got {values['tau']!r}")
+        if not 0.0 < values["model_tau"] <= 1.0:
+            raise ValueError(f"model_tau must be in (0, 1], got {values['model_tau']!r}")
         if not 0.0 <= values["random_action_prob"] <= 1.0:
             raise ValueError(f"random_action_prob must be in [0, 1], got {values['random_action_prob']!r}")
+        for name in ("learning_rate", "model_learning_rate"):
+            value = values[name]
+            if not callable(value) and (not is_number(value) or not np.isfinite(value) or value < 0):
+                raise ValueError(f"{name} must be a finite number >= 0 or a schedule (a callable), got {value!r}")
+        EPR._check_ent_coef(values["ent_coef"], values["target_entropy"])
+
+    @staticmethod
+    def _check_ent_coef(ent_coef: Any, target_entropy: Any) -> None:
+        """``ent_coef``: ``"auto"``, ``"auto_<init>"`` with init > 0, or a finite number >= 0; ``target_entropy``:
+        ``"auto"`` or a finite number."""
+        expected = "'auto', 'auto_<initial value > 0>' (e.g. 'auto_0.1') or a finite number >= 0"
+        if isinstance(ent_coef, str):
+            init = ent_coef[len("auto_") :] if ent_coef.startswith("auto_") else None
+            if ent_coef != "auto" and init is None:
+                raise ValueError(f"ent_coef must be {expected}, got {ent_coef!r}")
+            if init is not None:
+                try:
+                    value = float(init)
+                except ValueError:
+                    value = float("nan")
+                if not np.isfinite(value) or value <= 0:
+                    raise ValueError(f"ent_coef must be {expected}, got {ent_coef!r}")
+        elif isinstance(ent_coef, bool) or not isinstance(ent_coef, int | float | np.integer | np.floating) or not (
+            np.isfinite(ent_coef) and ent_coef >= 0
+        ):
+            raise ValueError(f"ent_coef must be {expected}, got {ent_coef!r}")
+        if not (target_entropy == "auto" or (
+            not isinstance(target_entropy, bool | str)
+            and isinstance(target_entropy, int | float | np.integer | np.floating)
+            and np.isfinite(target_entropy)
+        )):
+            raise ValueError(f"target_entropy must be 'auto' or a finite number, got {target_entropy!r}")
 
     def _check_action_space(self) -> None:
         action_space = getattr(self, "action_space", None)
@@ -510,26 +638,21 @@ class EPR(OffPolicyAlgorithm):
                 f"EPR needs a HistoryReplayBuffer (it samples history windows), got {self.replay_buffer_class.__name__}"
             )
         self.replay_buffer_kwargs = {**self.replay_buffer_kwargs, "history_length": self.history_length}
-        if "optimizer_kwargs" not in self.policy_kwargs and self.device.type in ("cpu", "cuda"):
-            # Fused Adam: one kernel per step instead of a loop over the parameters (faster updates, most at the
-            # paper's sizes); pass optimizer_kwargs={} in policy_kwargs to opt out
-            self.policy_kwargs = {**self.policy_kwargs, "optimizer_kwargs": {"fused": True}}
-        self.policy_kwargs = {
-            **self.policy_kwargs,
-            "history_length": self.history_length,
-            "embedding_dim": self.embedding_dim,
-            "n_random_features": self.n_random_features,
-            "energy_lambda": self.energy_lambda,
-            "critic_trains_encoder": self.critic_trains_encoder,
-            "model_learning_rate": self.model_learning_rate,
-        }
-        super()._setup_model()
+        # The policy is built with the user's policy_kwargs plus the algorithm-level ones; self.policy_kwargs keeps
+        # (and saves) only the user's, so that load(path, policy_kwargs=...) accepts the kwargs the model was made with
+        user_policy_kwargs = self.policy_kwargs
+        self.policy_kwargs = {**user_policy_kwargs, **self._algorithm_policy_kwargs(user_policy_kwargs)}
+        try:
+            super()._setup_model()
+        finally:
+            self.policy_kwargs = user_policy_kwargs
         self._create_aliases()
         if getattr(self, "_has_elliptical_bonus", False):
             # Sigma = lambda_b I until a ConfidenceBonusCallback builds it (or load() fills in the saved one)
             self._elliptical_bonus = EllipticalBonus(self.n_random_features, self.bonus_ridge, device=self.device)
         self.model_lr_schedule = FloatSchedule(self.model_learning_rate)
         self._compiled_update = None  # rebuilt on the new modules at the next train() call
+        self._last_finite_state = None
         if self.target_entropy == "auto":
             self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr,arg-type]
         else:
@@ -546,6 +669,26 @@ class EPR(OffPolicyAlgorithm):
         else:
             self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
 
+    def _algorithm_policy_kwargs(self, user_policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+        """
+        The policy arguments that come from EPR's own arguments (they override the user's ``policy_kwargs``).
+
+        :param user_policy_kwargs: the ``policy_kwargs`` given by the user
+        """
+        extra: dict[str, Any] = {
+            "history_length": self.history_length,
+            "embedding_dim": self.embedding_dim,
+            "n_random_features": self.n_random_features,
+            "energy_lambda": self.energy_lambda,
+            "critic_trains_encoder": self.critic_trains_encoder,
+            "model_learning_rate": self.model_learning_rate,
+        }
+        if "optimizer_kwargs" not in user_policy_kwargs and self.device.type in ("cpu", "cuda"):
+            # Fused Adam: one kernel per step instead of a loop over the parameters (faster updates, most at the
+            # paper's sizes); pass optimizer_kwargs={} in policy_kwargs to opt out
+            extra["optimizer_kwargs"] = {"fused": True}
+        return extra
+
     def _create_aliases(self) -> None:
         self.actor = self.policy.actor
         self.critic = self.policy.critic
@@ -560,9 +703,20 @@ class EPR(OffPolicyAlgorithm):
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
         env_resets = reset_num_timesteps or self._last_obs is None
-        total_timesteps, callback = super()._setup_learn(
-            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
-        )
+        replay_buffer = getattr(self, "replay_buffer", None)
+        if env_resets and replay_buffer is not None:
+            # The episodes in the buffer end here, cut (truncated): with optimize_memory_usage their next
+            # observations must be kept aside before the first step of the new episodes overwrites them
+            replay_buffer.truncate_episodes()
+        with warnings.catch_warnings():
+            # SB3 warns that it marks the last stored step done when optimize_memory_usage is on; EPR's buffer
+            # already ended that episode exactly (truncate_episodes above)
+            warnings.filterwarnings("ignore", message="The last trajectory in the replay buffer will be truncated")
+            total_timesteps, callback = super()._setup_learn(
+                total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+            )
+        if env_resets:
+            self._check_observations(self._last_obs, "reset observation")  # type: ignore[arg-type]
         if env_resets or self._rollout_window is None:
             # A new episode starts in every env: the buffer must not join it to the previous step
             self.replay_buffer.start_new_episodes()
@@ -608,11 +762,50 @@ class EPR(OffPolicyAlgorithm):
         dones: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
+        if np.any(dones):  # new_obs holds the first observation of the next episode there (auto-reset)
+            self._check_observations(new_obs, "reset observation", np.asarray(dones, dtype=bool))
+        self._warn_if_large_rewards(reward)
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         assert self._rollout_window is not None
         # The window moves on with the executed action; it restarts where an episode ended (new_obs is then
         # the first observation of the next episode, VecEnv resets automatically)
         self._rollout_window.push(buffer_action, new_obs, dones)
+
+    @staticmethod
+    def _check_observations(obs: np.ndarray | dict[str, np.ndarray], what: str, envs: np.ndarray | None = None) -> None:
+        """
+        Refuse NaN, inf and values beyond float32's range in observations of the env, as the buffer does.
+
+        :param obs: the observations of all envs
+        :param what: what they are, for the message
+        :param envs: which envs to check (boolean, all if None)
+        """
+        items = obs.items() if isinstance(obs, dict) else [("obs", obs)]
+        for key, value in items:
+            value = np.asarray(value)
+            if envs is not None and value.ndim > 0 and len(value) == len(envs):
+                value = np.where(envs.reshape((-1,) + (1,) * (value.ndim - 1)), value, 0)
+            check_env_values(f"{what} '{key}'", value)
+
+    # Rewards beyond this magnitude are warned about once per model (the critic's loss grows as their square)
+    large_reward_threshold: ClassVar[float] = 1e6
+    _warned_large_rewards: bool = False
+
+    def _warn_if_large_rewards(self, reward: np.ndarray) -> None:
+        """Warn once per model when a reward (as the critic sees it) exceeds :attr:`large_reward_threshold`."""
+        if self._warned_large_rewards or not np.size(reward):
+            return
+        largest = float(np.max(np.abs(np.asarray(reward, dtype=np.float64))))
+        if largest > self.large_reward_threshold:
+            self._warned_large_rewards = True
+            warnings.warn(
+                f"A reward of magnitude {largest:.3g} reached EPR (more than {self.large_reward_threshold:.0e}): the "
+                "critic's TD loss grows as its square, and training is likely to be slow or unstable. Scale the "
+                "rewards, e.g. with stable_baselines3.common.vec_env.VecNormalize(env, norm_reward=True) "
+                "(this warning is shown once per model).",
+                UserWarning,
+                stacklevel=2,
+            )
 
     def predict(  # type: ignore[override]
         self,
@@ -668,6 +861,7 @@ class EPR(OffPolicyAlgorithm):
         beta_arg: float | th.Tensor = beta
         if compile_kwargs(self.compile_update) is not None:
             step, beta_arg = self._compiled_step(), self._compiled_beta.fill_(beta)
+        self._keep_finite_state()
         logs = _TrainLogs()
         for gradient_step in range(gradient_steps):
             for _ in range(self.representation_updates - 1):  # extra (f, g) updates on eq. 18 (eager)
@@ -676,9 +870,61 @@ class EPR(OffPolicyAlgorithm):
             extra = self.sample_extra_negatives()
             update_heads = gradient_step % self.target_update_interval == 0
             logs.extend(step(data, extra, update_heads, mode, beta_arg))
+        self._check_finite_updates(logs, gradient_steps)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         logs.record(self.logger)
+
+    def _state_tensors(self) -> tuple[list[th.Tensor], list[th.optim.Optimizer]]:
+        """The tensors and optimizers that a train() call changes."""
+        tensors = [*self.policy.parameters(), *self.policy.buffers()]
+        if self.log_ent_coef is not None:
+            tensors.append(self.log_ent_coef)
+        if self._elliptical_bonus is not None:
+            tensors.extend(self._elliptical_bonus.buffers())
+        optimizers = [self.policy.model_optimizer, self.policy.critic_optimizer, self.actor.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        return tensors, optimizers
+
+    def _keep_finite_state(self) -> None:
+        """Copy the state that the coming train() call changes, to restore it if the call turns it non-finite."""
+        tensors, optimizers = self._state_tensors()
+        keeper = self._last_finite_state
+        if keeper is None or keeper.optimizers != optimizers:
+            self._last_finite_state = _LastFiniteState(tensors, optimizers)
+        else:
+            keeper.capture(tensors)
+
+    def _check_finite_updates(self, logs: _TrainLogs, gradient_steps: int) -> None:
+        """
+        After the updates of a train() call: if a loss or a parameter is NaN or inf, restore the parameters (and
+        optimizer states) of before the call, the last finite ones, and raise a ``FloatingPointError`` naming the
+        loss and the update. One host read per call.
+
+        :param logs: the call's logged losses
+        :param gradient_steps: the number of updates of the call
+        """
+        keeper = self._last_finite_state
+        assert keeper is not None
+        losses = [value for values in logs.values.values() for value in values]
+        if keeper.all_finite(losses):
+            return
+        keeper.restore()
+        first, last = self._n_updates + 1, self._n_updates + gradient_steps
+        culprit = f"the parameters became non-finite in updates {first} to {last}"
+        for name, values in logs.values.items():
+            bad = [index for index, value in enumerate(values) if not bool(th.isfinite(value).all())]
+            if bad:
+                per_update = max(len(values) // max(gradient_steps, 1), 1)
+                update = first + bad[0] // per_update
+                culprit = f"train/{name} became {float(values[bad[0]].reshape(-1)[0])} at update {update}"
+                break
+        raise FloatingPointError(
+            f"EPR stopped: {culprit}. The parameters and optimizer states were restored to their values after "
+            f"update {first - 1}, the last finite ones (save() writes those). Common causes: observations or "
+            "rewards of a huge magnitude (normalize them, e.g. with VecNormalize), or too large learning rates."
+        )
 
     def gradient_step(
         self,
@@ -1207,8 +1453,9 @@ class EPR(OffPolicyAlgorithm):
     # ------------------------------------------------------------------ saving
     def _excluded_save_params(self) -> list[str]:
         excluded = ["actor", "critic", "critic_target", "_rollout_window", "_elliptical_bonus", "_offline_source"]
-        excluded += ["_compiled_update", "_compiled_adam", "_compiled_beta"]  # rebuilt at train()
+        excluded += ["_compiled_update", "_compiled_adam", "_compiled_beta", "_last_finite_state"]  # rebuilt at train()
         excluded += ["_previous_predict_without_state", "_warned_predict_without_state"]  # per model, not saved
+        excluded += ["_warned_large_rewards"]
         return [*super()._excluded_save_params(), *excluded]
 
     def save(

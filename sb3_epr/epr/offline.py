@@ -244,11 +244,7 @@ def _from_sb3_buffer(buffer: ReplayBuffer) -> dict[str, Any]:
     if size == 0:
         raise ValueError("The saved replay buffer is empty (0 transitions)")
     order = (np.arange(size) + buffer.pos) % buffer.buffer_size if buffer.full else np.arange(size)
-    obs_store, next_store = buffer.observations, buffer.next_observations
-    unwrap = isinstance(buffer, HistoryReplayBuffer) and not buffer.is_dict
-    if unwrap:
-        obs_store = obs_store["obs"]  # type: ignore[index]
-        next_store = next_store.get("obs") if isinstance(next_store, dict) else next_store  # type: ignore[union-attr,assignment]
+    obs_store, next_store = buffer.observations, getattr(buffer, "next_observations", None)
     optimize = bool(getattr(buffer, "optimize_memory_usage", False))
     if optimize:
         raise ValueError(

@@ -129,6 +129,42 @@ class RandomFeatureCritic(nn.Module):
         return self.linear(phi) + (hidden * self.out_weight).sum(dim=2)
 
 
+class HistoryActor(Actor):
+    """
+    SB3's SAC actor on the history window: its input is the window's features (see
+    :meth:`EPRPolicy.history_features`), not an observation. Its ``predict`` refuses an input of another size
+    with a message that says what to use: :meth:`EPRPolicy.predict` (or ``EPR.predict``) with the state, or
+    :meth:`EPRPolicy.act_on_window` / ``EPRPolicy.forward`` as tensor functions (for ``torch.jit``, ONNX).
+    It takes the arguments of SB3's ``Actor``.
+    """
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        SB3's ``predict`` on window features of size ``features_dim``; anything else raises a ``ValueError``.
+
+        :param observation: window features ``(features_dim,)`` or ``(n_envs, features_dim)``
+        :param state: unused
+        :param episode_start: unused
+        :param deterministic: return the mean action
+        """
+        size = None if isinstance(observation, dict) else np.asarray(observation).shape[-1:]
+        if size != (self.features_dim,):
+            raise ValueError(
+                f"model.actor acts on the features of a history window (vectors of size {self.features_dim}), not on "
+                "observations. Act on observations with model.predict(obs, state=state, episode_start=episode_start) "
+                "(or model.policy.predict), which keeps the window; as tensor functions (torch.jit, ONNX export) "
+                "use model.policy(obs_tensor) for a fresh window, or model.policy.act_on_window(observations, "
+                "history_actions, history_mask) for a window of your own."
+            )
+        return super().predict(observation, state, episode_start, deterministic)
+
+
 def _as_hidden_dim(qf_arch: list[int] | int) -> int:
     if isinstance(qf_arch, int):
         return qf_arch
@@ -177,7 +213,7 @@ class EPRPolicy(BasePolicy):
         ``n_heads``, ``n_layers``, ``ff_dim`` for ``"transformer"``)
     """
 
-    actor: Actor
+    actor: HistoryActor
     critic: RandomFeatureCritic
     critic_target: RandomFeatureCritic
     random_directions: th.Tensor
@@ -303,7 +339,7 @@ class EPRPolicy(BasePolicy):
         self.critic_target.requires_grad_(False)
 
         history_space = spaces.Box(-np.inf, np.inf, shape=(self.history_dim,), dtype=np.float32)
-        self.actor = Actor(
+        self.actor = HistoryActor(
             history_space,
             self.action_space,  # type: ignore[arg-type]
             net_arch=list(self.net_arch["pi"]),
@@ -433,8 +469,41 @@ class EPRPolicy(BasePolicy):
         return history.detach() if self._extractor_has_params else history
 
     # ------------------------------------------------------------------ acting
-    def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
-        return self._predict(obs, deterministic=deterministic)
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        """
+        Scaled actions in [-1, 1] for observations, each on a fresh window that holds only that observation
+        (what :meth:`predict` does with ``state=None``); a tensor function, for ``torch.jit`` or an ONNX export.
+
+        :param obs: observations ``(B, *obs_shape)`` as tensors (a dict of such for Dict spaces), not preprocessed
+        :param deterministic: return the mean action
+        :return: ``(B, action_dim)``
+        """
+
+        def fresh(value: th.Tensor) -> th.Tensor:
+            before = value.new_zeros((value.shape[0], self.history_length - 1, *value.shape[1:]))
+            return th.cat([before, value.unsqueeze(1)], dim=1)
+
+        window: PyTorchObs = {key: fresh(value) for key, value in obs.items()} if isinstance(obs, dict) else fresh(obs)
+        reference = next(iter(obs.values())) if isinstance(obs, dict) else obs
+        batch, action_dim = reference.shape[0], get_action_dim(self.action_space)
+        actions = th.zeros((batch, self.history_length - 1, action_dim), device=reference.device)
+        mask = th.cat([th.zeros((batch, self.history_length - 1)), th.ones((batch, 1))], dim=1).to(reference.device)
+        return self.act_on_window(window, actions, mask, deterministic)
+
+    def act_on_window(
+        self, observations: PyTorchObs, history_actions: th.Tensor, history_mask: th.Tensor, deterministic: bool = False
+    ) -> th.Tensor:
+        """
+        Scaled actions in [-1, 1] for given windows, as tensors (the fields of a :class:`HistoryState`): a tensor
+        function, for ``torch.jit`` or an ONNX export of the history-dependent policy.
+
+        :param observations: ``(B, L, *obs_shape)`` (a dict of such for Dict spaces), not preprocessed
+        :param history_actions: the scaled actions between them, ``(B, L - 1, action_dim)``
+        :param history_mask: 1.0 for the steps inside the episode, ``(B, L)``
+        :param deterministic: return the mean action
+        :return: ``(B, action_dim)``
+        """
+        return self._predict(self.history_features(observations, history_actions, history_mask), deterministic)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         """Scaled actions from window features ``(B, history_dim)``."""
