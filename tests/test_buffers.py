@@ -136,14 +136,13 @@ def test_memory_does_not_grow_with_history_length():
     sizes = {}
     for length in (1, 8):
         buffer = HistoryReplayBuffer(1000, OBS_SPACE, ACTION_SPACE, "cpu", history_length=length)
-        sizes[length] = sum(a.nbytes for a in buffer.observations.values()) + sum(
-            a.nbytes for a in buffer.next_observations.values()) + buffer.actions.nbytes
+        sizes[length] = buffer.observations.nbytes + buffer.next_observations.nbytes + buffer.actions.nbytes
     assert sizes[1] == sizes[8]
     sb3 = ReplayBuffer(1000, OBS_SPACE, ACTION_SPACE, "cpu")
     ours = HistoryReplayBuffer(1000, OBS_SPACE, ACTION_SPACE, "cpu", history_length=8)
     sb3_bytes = sum(a.nbytes for a in (sb3.observations, sb3.next_observations, sb3.actions, sb3.rewards, sb3.dones,
                                        sb3.timeouts))
-    ours_bytes = sum(a.nbytes for a in (*ours.observations.values(), *ours.next_observations.values(), ours.actions,
+    ours_bytes = sum(a.nbytes for a in (ours.observations, ours.next_observations, ours.actions,
                                         ours.rewards, ours.dones, ours.timeouts, ours.episode_steps))
     assert ours_bytes <= 1.1 * sb3_bytes
 

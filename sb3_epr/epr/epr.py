@@ -18,14 +18,17 @@ EPR: Energy-based Predictive Representations, as an SB3 off-policy algorithm.
 6. :meth:`EPR.polyak_updates` of the critic heads (``tau``) and of f (``model_tau``).
 """
 
+import errno
 import io
 import json
 import os
 import pathlib
+import re
 import stat
 import uuid
 import warnings
 import zipfile
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
@@ -38,6 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.sac.policies import Actor
 from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_learning_rate
@@ -246,6 +250,39 @@ def _frozen(*modules: nn.Module) -> Iterator[None]:
             param.requires_grad_(True)
 
 
+def _temporary_name(final: pathlib.Path) -> str:
+    """The name of a temporary file for ``final``: hidden, with the writer's pid (to tell stale ones apart)."""
+    return f".{final.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
+
+
+def _remove_stale_temporaries(final: pathlib.Path) -> None:
+    """
+    Remove the temporary files that earlier saves of ``final`` left behind when they were killed: those of a
+    process that no longer runs (or of an older naming without a pid). A save in progress elsewhere is left alone.
+    """
+    pattern = re.compile(rf"^\.{re.escape(final.name)}\.(?:(\d+)\.)?[0-9a-f]{{32}}\.tmp$")
+    try:
+        candidates = list(final.parent.iterdir())
+    except OSError:
+        return
+    for candidate in candidates:
+        match = pattern.match(candidate.name)
+        if match is None:
+            continue
+        pid = int(match.group(1)) if match.group(1) else None
+        if pid is not None and pid != os.getpid():
+            try:
+                os.kill(pid, 0)
+                continue  # its writer still runs
+            except ProcessLookupError:
+                pass
+            except PermissionError:
+                continue  # a running process of another user
+        elif pid == os.getpid():
+            continue  # another save of this process, in progress (a thread)
+        candidate.unlink(missing_ok=True)
+
+
 def _atomic_write(
     path: str | pathlib.Path | io.BufferedIOBase, suffix: str, write: Callable[[pathlib.Path | io.BufferedIOBase], None]
 ) -> None:
@@ -253,17 +290,28 @@ def _atomic_write(
     Run ``write`` on a temporary file next to ``path`` (SB3's naming: ``.<suffix>`` added when the path has none),
     flush it to disk, then ``os.replace`` it onto the final path. On any error the temporary file is removed and the
     file at ``path``, if any, is left as it was. Streams are written directly.
+
+    As SB3's plain write would: a symbolic link at ``path`` is written through (its target is replaced), and a file
+    that this process may not write raises a ``PermissionError``. Temporary files left by killed saves of the same
+    path are removed.
     """
     if not isinstance(path, str | pathlib.Path):
         write(path)
         return
+    if str(path) == "":
+        raise ValueError(f"path must name a file to save to (e.g. 'model.zip'), got {path!r}")
     final = pathlib.Path(path)
     if final.suffix == "":
         final = final.with_name(f"{final.name}.{suffix}")
+    if final.is_symlink():
+        final = pathlib.Path(os.path.realpath(final))  # write through the link, as open() would
     if final.is_dir():
         raise IsADirectoryError(f"Cannot save to {final}: it is a folder")
+    if final.exists() and not os.access(final, os.W_OK):
+        raise PermissionError(errno.EACCES, f"Cannot save to {final}: the file is not writable (as SB3's save)", str(final))
     final.parent.mkdir(parents=True, exist_ok=True)
-    temporary = final.with_name(f".{final.name}.{uuid.uuid4().hex}.tmp")
+    _remove_stale_temporaries(final)
+    temporary = final.with_name(_temporary_name(final))
     try:
         write(temporary)
         with open(temporary, "rb+") as written:
@@ -281,30 +329,57 @@ def _policy_module(data: dict[str, Any]) -> str:
     return policy_class.get("__module__", "?") if isinstance(policy_class, dict) else "?"
 
 
+# The files of an EPR archive besides "data" (saved by _get_torch_save_params), and the integer fields of "data"
+_REQUIRED_ARCHIVE_FILES = ("policy.pth", "actor.optimizer.pth", "policy.critic_optimizer.pth", "policy.model_optimizer.pth")
+_INTEGER_FIELDS = ("history_length", "embedding_dim", "n_random_features", "n_extra_negatives", "representation_updates")
+
+
+def _read_archive(archive: zipfile.ZipFile, what: Any) -> dict[str, Any]:
+    """The ``data`` of an SB3 archive, after checking every member's CRC (a damaged file is named)."""
+    damaged = archive.testzip()
+    if damaged is not None:
+        raise ValueError(f"{what} is damaged: its member {damaged!r} fails its CRC check (the file was corrupted)")
+    data = json.loads(archive.read("data"))
+    if not isinstance(data, dict):
+        raise ValueError(f"{what}: its 'data' member is not a JSON object")
+    data["__archive_files__"] = archive.namelist()
+    return data
+
+
 def _check_epr_file(path: str | pathlib.Path | io.BufferedIOBase) -> None:
     """Raise a clear error if ``path`` is not a model saved by EPR (before SB3 tries to rebuild it)."""
     what = path if isinstance(path, str | pathlib.Path) else "the given stream"
     try:
         if isinstance(path, str | pathlib.Path):
+            if str(path) == "":
+                raise ValueError(f"path must name a saved model (e.g. 'model.zip'), got {path!r}")
             candidate = pathlib.Path(path)
             if not candidate.exists() and candidate.with_suffix(".zip").exists():
                 candidate = candidate.with_suffix(".zip")
             if not candidate.exists():
                 raise FileNotFoundError(f"No EPR model at {path} (nor {path}.zip)")
             with zipfile.ZipFile(candidate) as archive:
-                data = json.loads(archive.read("data"))
+                data = _read_archive(archive, what)
         else:
             start = path.tell()
             with zipfile.ZipFile(path) as archive:  # type: ignore[arg-type]
-                data = json.loads(archive.read("data"))
+                data = _read_archive(archive, what)
             path.seek(start)
-    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError) as error:
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError, zlib.error, EOFError) as error:
         raise ValueError(f"{what} is not a model saved by EPR.save() (not an SB3 zip archive: {error})") from error
     policy_class = json.dumps(data.get("policy_class", ""))
     if "history_length" not in data or "sb3_epr" not in policy_class:
         raise ValueError(
             f"{what} is an SB3 archive but not an EPR model (its policy comes from {_policy_module(data)!r}"
             " and it has no history_length). Load it with the algorithm class that saved it."
+        )
+    for field in _INTEGER_FIELDS:
+        if field in data and (isinstance(data[field], bool) or not isinstance(data[field], int)):
+            raise ValueError(f"{what}: the field {field!r} of its 'data' must be an integer, got {data[field]!r}")
+    missing = [name for name in _REQUIRED_ARCHIVE_FILES if name not in data["__archive_files__"]]
+    if missing:
+        raise ValueError(
+            f"{what} lacks {missing} (the parameters and optimizer states of the policy): it is incomplete"
         )
 
 
@@ -1483,6 +1558,20 @@ class EPR(OffPolicyAlgorithm):
         :param path: where to save (``.pkl`` is added when the path has no suffix), or an open binary stream
         """
         _atomic_write(path, "pkl", super().save_replay_buffer)
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """
+        Load a replay buffer saved by ``save_replay_buffer``, after checking that it fits the model: a
+        :class:`HistoryReplayBuffer` with the model's history length, spaces and number of envs. A buffer that
+        does not fit raises a clear error and the model keeps its current buffer.
+
+        :param path: the pickle file (``.pkl`` is added when the path has no suffix), or an open binary stream
+        :param truncate_last_traj: unused (for HER in SB3; EPR ends the stored episodes when the env is reset)
+        """
+        buffer = load_from_pkl(path, self.verbose)
+        check_buffer_fits(buffer, self, online=True)
+        buffer.device = self.device  # the saved device may not exist here (as SB3 does)
+        self.replay_buffer = buffer
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "policy.critic_optimizer", "policy.model_optimizer"]

@@ -378,8 +378,27 @@ def load_offline_buffer(dataset: Any, model: "EPR") -> HistoryReplayBuffer:
     return buffer
 
 
-def check_buffer_fits(buffer: HistoryReplayBuffer, model: "EPR") -> None:
-    """Raise a ValueError if a history buffer passed to ``learn_offline`` does not fit the model."""
+def check_buffer_fits(buffer: Any, model: "EPR", online: bool = False) -> None:
+    """
+    Raise a clear error if a replay buffer does not fit the model: another class than a history buffer, another
+    history length L, other observation or action spaces, and (``online``: to collect into it) another number of
+    envs. Used by ``learn_offline`` (an empty buffer is refused there) and ``load_replay_buffer``.
+
+    :param buffer: the buffer
+    :param model: the EPR model
+    :param online: the buffer will also receive the model's env steps (``load_replay_buffer``)
+    """
+    where = "load_replay_buffer()" if online else "learn_offline()"
+    if not isinstance(buffer, HistoryReplayBuffer):
+        hint = (
+            " It can be read as an offline dataset: model.learn_offline(path_of_the_pickle)."
+            if isinstance(buffer, ReplayBuffer)
+            else ""
+        )
+        raise TypeError(
+            f"The replay buffer passed to {where} is a {type(buffer).__name__}; EPR needs a HistoryReplayBuffer "
+            f"(saved by an EPR model).{hint}"
+        )
     if buffer.history_length != model.history_length:
         raise ValueError(
             f"The replay buffer builds windows of {buffer.history_length} steps, the model's history_length is "
@@ -387,5 +406,10 @@ def check_buffer_fits(buffer: HistoryReplayBuffer, model: "EPR") -> None:
         )
     _check_space_match(buffer.observation_space, model.observation_space, "observation")
     _check_space_match(buffer.action_space, model.action_space, "action")
-    if buffer.stored_size() == 0:
+    if online and model.env is not None and buffer.n_envs != model.n_envs:
+        raise ValueError(
+            f"The replay buffer was filled by {buffer.n_envs} envs, the model's env has {model.n_envs}: it cannot "
+            "store the model's steps (use it offline with learn_offline(), or an env with as many envs)"
+        )
+    if not online and buffer.stored_size() == 0:
         raise ValueError("The replay buffer passed to learn_offline() is empty (0 transitions)")
