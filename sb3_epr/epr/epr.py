@@ -62,6 +62,7 @@ from sb3_epr.common.buffers import (
     check_env_values,
 )
 from sb3_epr.common.history import HistoryState, HistoryWindow
+from sb3_epr.common.vec_env import watch_subproc_workers
 from sb3_epr.epr.policies import (
     CnnPolicy,
     EPRPolicy,
@@ -1421,9 +1422,13 @@ class EPR(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfEPR:
-        """SB3's ``learn``; the bonus, if any, is optimistic (UCB: r + beta b)."""
+        """
+        SB3's ``learn``; the bonus, if any, is optimistic (UCB: r + beta b). With a ``SubprocVecEnv``, a worker
+        that dies raises a :class:`~sb3_epr.common.vec_env.SubprocWorkerError` naming its env index (instead of a
+        hang), and the VecEnv is closed (see :func:`~sb3_epr.common.vec_env.watch_subproc_workers`).
+        """
         self._offline_source = None  # the buffer now also holds collected transitions
-        with self.bonus_mode_scope("optimistic"):
+        with self.bonus_mode_scope("optimistic"), watch_subproc_workers(self.env):
             return super().learn(
                 total_timesteps=total_timesteps,
                 callback=callback,
