@@ -176,9 +176,10 @@ def test_set_env_and_parameters(small_kwargs, tmp_path):
     assert {"policy", "actor.optimizer", "policy.critic_optimizer", "policy.model_optimizer"} <= set(parameters)
     with pytest.raises(RuntimeError, match="not_a_key"):
         other.set_parameters({"policy": {"not_a_key": th.zeros(1)}}, exact_match=True)
-    model.set_env(DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 2))
-    model.learn(40)
-    assert model.n_envs == 2
+    new_env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+    model.set_env(new_env)
+    model.learn(40, reset_num_timesteps=False)
+    assert model.get_env() is new_env and model.num_timesteps == 100
     with pytest.raises(ValueError):
         model.set_env(gym.make("MountainCarContinuous-v0"))
 
