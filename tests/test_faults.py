@@ -7,7 +7,9 @@ import json
 import multiprocessing
 import os
 import pathlib
+import shutil
 import signal
+import tempfile
 import time
 import warnings
 import zipfile
@@ -259,19 +261,37 @@ def test_kill_during_save_keeps_the_old_files_and_leaves_no_temporary(small_kwar
     assert _temporaries(tmp_path) == []
 
 
-def test_save_over_a_read_only_file_behaves_as_sb3(small_kwargs, tmp_path):
-    outcomes = {}
-    for name, algo in (("sac.zip", SAC("MlpPolicy", "Pendulum-v1")), ("epr.zip", EPR("MlpPolicy", "Pendulum-v1", **small_kwargs))):
-        path = tmp_path / name
-        path.write_bytes(b"old")
-        os.chmod(path, 0o444)
+def _try_saves(algos: dict[str, object], folder: pathlib.Path) -> None:
+    """In a forked child (as an unprivileged user when the tests run as root): save each algo over its read-only
+    file; the exit code has one bit per algo that was refused."""
+    if os.getuid() == 0:
+        os.setgid(65534)
+        os.setuid(65534)  # root may write any file: test as "nobody"
+    refused = 0
+    for bit, (name, algo) in enumerate(algos.items()):
         try:
-            algo.save(path)
-            outcomes[name] = "saved"
+            algo.save(folder / name)  # type: ignore[attr-defined]
         except PermissionError:
-            outcomes[name] = "refused"
-            assert path.read_bytes() == b"old"
-    assert outcomes["epr.zip"] == outcomes["sac.zip"]  # refused, unless the tests run as root (then both save)
+            refused |= 1 << bit
+    os._exit(refused)
+
+
+def test_save_over_a_read_only_file_is_refused_as_sb3_does(small_kwargs):
+    algos = {"sac.zip": SAC("MlpPolicy", "Pendulum-v1"), "epr.zip": EPR("MlpPolicy", "Pendulum-v1", **small_kwargs)}
+    folder = pathlib.Path(tempfile.mkdtemp(prefix="epr_read_only_"))
+    try:
+        os.chmod(folder, 0o777)  # the folder is writable by everyone, the files by nobody
+        for name in algos:
+            (folder / name).write_bytes(b"old")
+            os.chmod(folder / name, 0o444)
+        child = multiprocessing.get_context("fork").Process(target=_try_saves, args=(algos, folder))
+        child.start()
+        child.join()
+        assert child.exitcode == 0b11  # SB3 refuses (open() fails), and so does EPR
+        assert all((folder / name).read_bytes() == b"old" for name in algos)
+        assert _temporaries(folder) == []
+    finally:
+        shutil.rmtree(folder)
 
 
 def test_save_writes_through_a_symbolic_link(small_kwargs, tmp_path):
