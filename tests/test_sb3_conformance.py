@@ -88,8 +88,8 @@ def test_policy_only_save_load_and_predict(small_kwargs, tmp_path, history_lengt
     obs = model.get_env().reset()
     model.policy.save(tmp_path / "policy.pkl")
     policy = EPRPolicy.load(tmp_path / "policy.pkl")
-    expected, state = model.predict(obs, deterministic=True)
-    actions, policy_state = policy.predict(obs, deterministic=True)
+    expected, _ = model.predict(obs, deterministic=True)
+    actions, _ = policy.predict(obs, deterministic=True)
     np.testing.assert_allclose(actions, expected, rtol=1e-6)
     # the stand-alone forward takes observations (a fresh window, as predict without a state)
     with th.no_grad():
@@ -218,7 +218,9 @@ def test_vec_normalize_with_checkpoints(small_kwargs, tmp_path):
     model.learn(100, callback=checkpoint)
     saved = sorted(p.name for p in tmp_path.iterdir())
     assert {"epr_100_steps.zip", "epr_replay_buffer_100_steps.pkl", "epr_vecnormalize_100_steps.pkl"} <= set(saved)
-    restored_env = VecNormalize.load(str(tmp_path / "epr_vecnormalize_100_steps.pkl"), DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    restored_env = VecNormalize.load(
+        str(tmp_path / "epr_vecnormalize_100_steps.pkl"), DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+    )
     np.testing.assert_allclose(restored_env.obs_rms.mean, env.obs_rms.mean)
     loaded = EPR.load(tmp_path / "epr_100_steps.zip", env=restored_env)
     loaded.load_replay_buffer(tmp_path / "epr_replay_buffer_100_steps.pkl")

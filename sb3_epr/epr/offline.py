@@ -246,7 +246,7 @@ def _from_sb3_buffer(buffer: ReplayBuffer) -> dict[str, Any]:
     order = (np.arange(size) + buffer.pos) % buffer.buffer_size if buffer.full else np.arange(size)
     obs_store, next_store = buffer.observations, getattr(buffer, "next_observations", None)
     optimize = bool(getattr(buffer, "optimize_memory_usage", False))
-    if optimize:
+    if optimize or next_store is None:
         raise ValueError(
             "Replay buffers saved with optimize_memory_usage=True are not supported offline (their final "
             "observations are not all stored); save one with optimize_memory_usage=False"
