@@ -207,7 +207,10 @@ def test_buffer_stores_each_frame_once_as_uint8(setup, small_kwargs):
     single = buffer_class(
         capacity, buffer.observation_space, buffer.action_space, optimize_memory_usage=True, history_length=1
     )
-    assert sum(a.nbytes for a in buffer.observations.values()) == sum(a.nbytes for a in single.observations.values())
+    def stored_bytes(observations):
+        return sum(a.nbytes for a in observations.values()) if isinstance(observations, dict) else observations.nbytes
+
+    assert stored_bytes(buffer.observations) == stored_bytes(single.observations)
 
     model.learn(n_steps)
     record = model.env.envs[0].env.record  # type: ignore[union-attr]
