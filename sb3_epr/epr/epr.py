@@ -179,6 +179,7 @@ class _LastFiniteState:
         self.optimizers = optimizers
         self.sources: list[th.Tensor] = []
         self.copies: list[th.Tensor] = []
+        self.n_checked = 0
         self.known_states: list[set[int]] = []
         self.capture(tensors)
 
@@ -193,6 +194,7 @@ class _LastFiniteState:
             if isinstance(value, th.Tensor)
         ]
         sources = [tensor.detach() for tensor in [*tensors, *states]]
+        self.n_checked = len(tensors)  # Adam's states turn non-finite only with the parameters: these are checked
         same = len(sources) == len(self.sources) and all(a is b for a, b in zip(sources, self.sources, strict=True))
         if not same:
             self.sources = sources
@@ -202,8 +204,8 @@ class _LastFiniteState:
             th._foreach_copy_(self.copies, self.sources)
 
     def all_finite(self, extra: list[th.Tensor]) -> bool:
-        """Whether ``extra`` (e.g. the losses) and every kept floating tensor are finite: one host read."""
-        floating = [source for source in self.sources if source.is_floating_point()]
+        """Whether ``extra`` (e.g. the losses) and the kept floating tensors are finite: one host read."""
+        floating = [source for source in self.sources[: self.n_checked] if source.is_floating_point()]
         norms = [th.stack(th._foreach_norm(floating))] if floating else []
         values = [value.detach().reshape(-1).float() for value in [*extra, *norms]]
         return bool(th.isfinite(th.cat(values)).all()) if values else True
