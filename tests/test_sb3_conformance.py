@@ -191,8 +191,13 @@ def test_save_exclude_and_include(small_kwargs, tmp_path):
     model.verbose = 2
     model.save(tmp_path / "excluded2", exclude=["verbose"])
     assert EPR.load(tmp_path / "excluded2").verbose == 0
+    model.learn(10)  # the rollout window exists now; it is not saved by default
+    model.save(tmp_path / "default")
+    assert EPR.load(tmp_path / "default").rollout_window is None
     model.save(tmp_path / "included", include=["_rollout_window"])
-    assert "_rollout_window" in EPR.load(tmp_path / "included").__dict__
+    window = EPR.load(tmp_path / "included").rollout_window
+    assert window is not None
+    np.testing.assert_array_equal(window.observations, model.rollout_window.observations)
 
 
 def test_cnn_policy(small_kwargs, tmp_path):
