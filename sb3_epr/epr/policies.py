@@ -67,10 +67,28 @@ def representation_loss(
     :param normalization_coef: alpha, the weight of the normalisation term
     :return: the scalar loss
     """
+    positive_energy, log_partition, _ = energy_terms(f_normalized, g_positive, g_negatives, energy_lambda)
+    return (-positive_energy + normalization_coef * log_partition.pow(2)).mean()
+
+
+def energy_terms(
+    f_normalized: th.Tensor, g_positive: th.Tensor, g_negatives: th.Tensor, energy_lambda: float
+) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    r"""
+    The parts of eq. 18 for each row: the positive energy :math:`\tilde f^\top g(o_{t+1}) + \lambda`, the log
+    partition :math:`\log \tfrac1m \sum_i \exp(\tilde f^\top g(o_i) + \lambda)` and the ``(B, m)`` energies
+    against every negative.
+
+    :param f_normalized: f~(x_t, a_t), ``(B, d)``
+    :param g_positive: g(o_{t+1}), ``(B, d)``
+    :param g_negatives: g(o_i) of the m negatives, ``(m, d)``
+    :param energy_lambda: lambda
+    :return: positive energies ``(B,)``, log partitions ``(B,)``, energies ``(B, m)``
+    """
     positive_energy = (f_normalized * g_positive).sum(dim=1) + energy_lambda
     energies = f_normalized @ g_negatives.T + energy_lambda  # (B, m)
     log_partition = th.logsumexp(energies, dim=1) - math.log(g_negatives.shape[0])
-    return (-positive_energy + normalization_coef * log_partition.pow(2)).mean()
+    return positive_energy, log_partition, energies
 
 
 def random_features(f_normalized: th.Tensor, random_directions: th.Tensor, energy_lambda: float) -> th.Tensor:
@@ -108,9 +126,18 @@ class RandomFeatureCritic(nn.Module):
     :param hidden_dim: the width of W3 (the paper's critic size (1024, 1) means hidden_dim=1024)
     :param n_critics: number of heads (2 for clipped double Q, as in SAC)
     :param activation_fn: sigma
+    :param layer_norm: normalise each head's W3^T phi over its ``hidden_dim`` units (LayerNorm with a per-head
+        scale and shift) before sigma: ``sigma(LN_j(W3_j^T phi))``
     """
 
-    def __init__(self, n_features: int, hidden_dim: int, n_critics: int = 2, activation_fn: type[nn.Module] = nn.ReLU):
+    def __init__(
+        self,
+        n_features: int,
+        hidden_dim: int,
+        n_critics: int = 2,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        layer_norm: bool = False,
+    ):
         super().__init__()
         self.n_critics = n_critics
         self.hidden_dim = hidden_dim
@@ -119,13 +146,21 @@ class RandomFeatureCritic(nn.Module):
         self.activation = activation_fn()
         self.out_weight = nn.Parameter(th.empty(n_critics, hidden_dim))  # w2 of every head
         nn.init.uniform_(self.out_weight, -1.0 / math.sqrt(hidden_dim), 1.0 / math.sqrt(hidden_dim))
+        self.layer_norm = layer_norm
+        if layer_norm:  # created after the other parameters: the default heads draw the same initial weights
+            self.norm_scale = nn.Parameter(th.ones(n_critics, hidden_dim))
+            self.norm_shift = nn.Parameter(th.zeros(n_critics, hidden_dim))
 
     def forward(self, phi: th.Tensor) -> th.Tensor:
         """
         :param phi: ``(B, n)``
         :return: Q of every head, ``(B, n_critics)``
         """
-        hidden = self.activation(self.hidden(phi)).view(-1, self.n_critics, self.hidden_dim)
+        pre_activation = self.hidden(phi).view(-1, self.n_critics, self.hidden_dim)
+        if self.layer_norm:
+            normalized = F.layer_norm(pre_activation, (self.hidden_dim,))
+            pre_activation = normalized * self.norm_scale + self.norm_shift
+        hidden = self.activation(pre_activation)
         return self.linear(phi) + (hidden * self.out_weight).sum(dim=2)
 
 
@@ -211,6 +246,8 @@ class EPRPolicy(BasePolicy):
         :mod:`sb3_epr.common.history_encoders`). The actor reads the concatenated window in every case.
     :param history_encoder_kwargs: widths of the sequence encoder (``hidden_dim`` for ``"gru"``; ``model_dim``,
         ``n_heads``, ``n_layers``, ``ff_dim`` for ``"transformer"``)
+    :param layer_norm: a LayerNorm after every hidden layer of f and g (before the activation, as DroQ and
+        SimBa do) and in the critic heads (:class:`RandomFeatureCritic`); the actor is SAC's, unchanged
     """
 
     actor: HistoryActor
@@ -245,6 +282,7 @@ class EPRPolicy(BasePolicy):
         n_critics: int = 2,
         history_encoder: str = "mlp",
         history_encoder_kwargs: dict[str, Any] | None = None,
+        layer_norm: bool = False,
     ):
         if not isinstance(action_space, spaces.Box):
             raise TypeError(f"EPR is for continuous control: the action space must be a gymnasium Box, got {action_space}")
@@ -300,6 +338,9 @@ class EPRPolicy(BasePolicy):
         self.n_critics = n_critics
         self.history_encoder_kind = history_encoder
         self.history_encoder_kwargs = dict(history_encoder_kwargs or {})
+        if not isinstance(layer_norm, bool):
+            raise TypeError(f"layer_norm must be True or False, got {layer_norm!r}")
+        self.layer_norm = layer_norm
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -312,8 +353,10 @@ class EPRPolicy(BasePolicy):
         length = self.history_length
         self.history_dim = length * step_dim + (length - 1) * action_dim + (length if length > 1 else 0)
 
+        norms: list[type[nn.Module]] = [nn.LayerNorm] if self.layer_norm else []
+
         def mlp(in_dim: int, widths: list[int], out_dim: int) -> nn.Sequential:
-            return nn.Sequential(*create_mlp(in_dim, out_dim, list(widths), self.activation_fn))
+            return nn.Sequential(*create_mlp(in_dim, out_dim, list(widths), self.activation_fn, post_linear_modules=norms))
 
         def make_f() -> nn.Module:
             if self.history_encoder_kind == "mlp":
@@ -333,8 +376,9 @@ class EPRPolicy(BasePolicy):
         self.register_buffer("random_directions", th.randn(self.n_random_features, self.embedding_dim))
 
         hidden_dim = _as_hidden_dim(self.net_arch["qf"])
-        self.critic = RandomFeatureCritic(self.n_random_features, hidden_dim, self.n_critics, self.activation_fn)
-        self.critic_target = RandomFeatureCritic(self.n_random_features, hidden_dim, self.n_critics, self.activation_fn)
+        critic_args = (self.n_random_features, hidden_dim, self.n_critics, self.activation_fn, self.layer_norm)
+        self.critic = RandomFeatureCritic(*critic_args)
+        self.critic_target = RandomFeatureCritic(*critic_args)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
 
@@ -388,6 +432,7 @@ class EPRPolicy(BasePolicy):
                 n_critics=self.n_critics,
                 history_encoder=self.history_encoder_kind,
                 history_encoder_kwargs=self.history_encoder_kwargs,
+                layer_norm=self.layer_norm,
             )
         )
         return data
