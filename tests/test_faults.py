@@ -132,6 +132,25 @@ def test_non_finite_losses_stop_with_the_last_finite_parameters(small_kwargs, tm
     assert all(th.isfinite(p).all() for p in loaded.policy.parameters())
 
 
+def test_non_finite_update_restores_parameters_and_optimizer_states(small_kwargs):
+    model = EPR("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs)
+    model.learn(80)  # 30 updates: Adam's states exist
+    before = {name: value.clone() for name, value in model.policy.state_dict().items()}
+    optimizers = [model.policy.model_optimizer, model.policy.critic_optimizer, model.actor.optimizer]
+    states_before = [{k: v.clone() for k, v in optimizer.state_dict()["state"][0].items()} for optimizer in optimizers]
+    clean = model.replay_buffer.observations[:80].copy()
+    model.replay_buffer.observations[:80] = np.nan  # written behind the buffer's checks
+    with pytest.raises(FloatingPointError, match=r"(became nan|received NaN or inf) at update 31\b"):
+        model.train(gradient_steps=3, batch_size=32)
+    assert model.num_updates == 30
+    assert all(th.equal(value, before[name]) for name, value in model.policy.state_dict().items())
+    for optimizer, state in zip(optimizers, states_before, strict=True):
+        assert all(th.equal(optimizer.state_dict()["state"][0][k], v) for k, v in state.items())
+    model.replay_buffer.observations[:80] = clean
+    model.train(gradient_steps=3, batch_size=32)  # training goes on from the restored state
+    assert model.num_updates == 33
+
+
 @pytest.mark.parametrize(
     "kwargs, name",
     [

@@ -952,13 +952,18 @@ class EPR(OffPolicyAlgorithm):
             step, beta_arg = self._compiled_step(), self._compiled_beta.fill_(beta)
         self._keep_finite_state()
         logs = _TrainLogs()
-        for gradient_step in range(gradient_steps):
-            for _ in range(self.representation_updates - 1):  # extra (f, g) updates on eq. 18 (eager)
-                logs.add("representation_loss", self.representation_step(self.sample_batch(self.batch_size)))
-            data = self.sample_batch(batch_size)
-            extra = self.sample_extra_negatives()
-            update_heads = gradient_step % self.target_update_interval == 0
-            logs.extend(step(data, extra, update_heads, mode, beta_arg))
+        gradient_step = 0
+        try:
+            for gradient_step in range(gradient_steps):
+                for _ in range(self.representation_updates - 1):  # extra (f, g) updates on eq. 18 (eager)
+                    logs.add("representation_loss", self.representation_step(self.sample_batch(self.batch_size)))
+                data = self.sample_batch(batch_size)
+                extra = self.sample_extra_negatives()
+                update_heads = gradient_step % self.target_update_interval == 0
+                logs.extend(step(data, extra, update_heads, mode, beta_arg))
+        except ValueError as error:  # torch's distributions refuse NaN parameters before any loss exists
+            self._stop_if_non_finite(error, gradient_step)
+            raise
         self._check_finite_updates(logs, gradient_steps)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -1076,6 +1081,28 @@ class EPR(OffPolicyAlgorithm):
             f"update {first - 1}, the last finite ones (save() writes those). Common causes: observations or "
             "rewards of a huge magnitude (normalize them, e.g. with VecNormalize), or too large learning rates."
         )
+
+    def _stop_if_non_finite(self, error: ValueError, gradient_step: int) -> None:
+        """
+        A ``ValueError`` raised inside a train() call: if it comes from NaN or inf (torch's check of the actor's
+        distribution, or parameters that are no longer finite), restore the state of before the call and raise a
+        ``FloatingPointError`` naming the update; otherwise return (the caller re-raises the error).
+
+        :param error: the error
+        :param gradient_step: the index of the failing update inside the call
+        """
+        keeper = self._last_finite_state
+        assert keeper is not None
+        if "invalid values" not in str(error) and keeper.all_finite([]):
+            return
+        keeper.restore()
+        update = self._n_updates + gradient_step + 1
+        raise FloatingPointError(
+            f"EPR stopped: the actor's action distribution received NaN or inf at update {update} (from the "
+            f"observations or the parameters). The parameters and optimizer states were restored to their values "
+            f"after update {self._n_updates}, the last finite ones (save() writes those). Common causes: observations "
+            "or rewards of a huge magnitude (normalize them, e.g. with VecNormalize), or too large learning rates."
+        ) from error
 
     def gradient_step(
         self,
