@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from sb3_epr import EPR
@@ -208,6 +209,28 @@ def test_dead_subproc_worker_raises_a_clear_error(small_kwargs, start_method):
     start = time.monotonic()
     env.close()
     assert time.monotonic() - start < 1
+
+
+class KillWorker(BaseCallback):
+    """Kill a worker process of the training SubprocVecEnv with SIGKILL at a given step (as the OOM killer would)."""
+
+    def __init__(self, index: int, at_step: int):
+        super().__init__()
+        self.index, self.at_step = index, at_step
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.at_step:
+            os.kill(self.training_env.processes[self.index].pid, signal.SIGKILL)
+        return True
+
+
+def test_killed_subproc_worker_raises_a_clear_error(small_kwargs):
+    env = SubprocVecEnv([lambda: gym.make("Pendulum-v1")] * 2, start_method="fork")
+    model = EPR("MlpPolicy", env, **small_kwargs)
+    with pytest.raises(SubprocWorkerError, match=r"env index 0 died: it was killed by signal SIGKILL"):
+        model.learn(200, callback=KillWorker(index=0, at_step=20))
+    assert not any(process.is_alive() for process in env.processes)
+    env.close()
 
 
 # ---------------------------------------------------------------------- mismatched replay buffers

@@ -44,7 +44,8 @@ def find_subproc_vec_env(env: VecEnv | None) -> SubprocVecEnv | None:
     return env if isinstance(env, SubprocVecEnv) else None
 
 
-def _describe_exit(exitcode: int | None) -> str:
+def _describe_exit(exitcode: int | None, name: str) -> str:
+    """How a worker process ended, for the message (``name``: the process name that heads its traceback)."""
     if exitcode is None:
         return "it stopped answering"
     if exitcode < 0:
@@ -53,7 +54,10 @@ def _describe_exit(exitcode: int | None) -> str:
         except ValueError:
             name = str(-exitcode)
         return f"it was killed by signal {name} (out of memory, or killed from outside)"
-    return f"it exited with code {exitcode}: its env raised an exception, whose traceback the worker printed above"
+    return (
+        f"it exited with code {exitcode}: its env raised an exception, whose traceback the worker printed above "
+        f"(under the heading 'Process {name}:')"
+    )
 
 
 class _WorkerWatcher:
@@ -149,7 +153,8 @@ def _worker_error(watcher: _WorkerWatcher, index: int, error: BaseException) -> 
     process.join(timeout=1.0)
     watcher.shut_down()
     return SubprocWorkerError(
-        f"The SubprocVecEnv worker of env index {index} died: {_describe_exit(process.exitcode)}. The other workers "
+        f"The SubprocVecEnv worker of env index {index} died: {_describe_exit(process.exitcode, process.name)}. "
+        "The other workers "
         f"were stopped and the VecEnv is closed (close() returns at once). To see the exception in this process, "
         f"run the env in a DummyVecEnv, or check it with stable_baselines3.common.env_checker.check_env. "
         f"(The pipe to the worker reported {type(error).__name__}.)"
