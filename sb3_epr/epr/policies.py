@@ -532,7 +532,8 @@ class EPRPolicy(BasePolicy):
         reference = next(iter(obs.values())) if isinstance(obs, dict) else obs
         batch, action_dim = reference.shape[0], get_action_dim(self.action_space)
         actions = th.zeros((batch, self.history_length - 1, action_dim), device=reference.device)
-        mask = th.cat([th.zeros((batch, self.history_length - 1)), th.ones((batch, 1))], dim=1).to(reference.device)
+        mask = th.zeros((batch, self.history_length), device=reference.device)
+        mask[:, -1] = 1.0
         return self.act_on_window(window, actions, mask, deterministic)
 
     def act_on_window(
