@@ -198,16 +198,19 @@ def test_buffer_stores_each_frame_once_as_uint8(setup, small_kwargs):
     options = dict(buffer_size=capacity, optimize_memory_usage=True, learning_starts=n_steps)
     model = make_model(setup, small_kwargs, history_length=4, env=env, **options)
     buffer = model.replay_buffer
-    frames = buffer.observations["image" if setup == "multi_input" else "obs"]
+    frames = buffer.observations["image"] if setup == "multi_input" else buffer.observations
     assert frames.dtype == np.uint8
     assert frames.shape == (capacity, 1, 3, SIZE, SIZE)
-    assert buffer.next_observations == {}  # o_{t+1} is read from the next slot, not stored twice
+    assert buffer.next_observations in ({}, None)  # o_{t+1} is read from the next slot, not stored twice
     assert frames.nbytes == capacity * 3 * SIZE * SIZE
     buffer_class = type(buffer)
     single = buffer_class(
         capacity, buffer.observation_space, buffer.action_space, optimize_memory_usage=True, history_length=1
     )
-    assert sum(a.nbytes for a in buffer.observations.values()) == sum(a.nbytes for a in single.observations.values())
+    def stored_bytes(observations):
+        return sum(a.nbytes for a in observations.values()) if isinstance(observations, dict) else observations.nbytes
+
+    assert stored_bytes(buffer.observations) == stored_bytes(single.observations)
 
     model.learn(n_steps)
     record = model.env.envs[0].env.record  # type: ignore[union-attr]

@@ -18,14 +18,17 @@ EPR: Energy-based Predictive Representations, as an SB3 off-policy algorithm.
 6. :meth:`EPR.polyak_updates` of the critic heads (``tau``) and of f (``model_tau``).
 """
 
+import errno
 import io
 import json
 import os
 import pathlib
+import re
 import stat
 import uuid
 import warnings
 import zipfile
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
@@ -38,6 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.sac.policies import Actor
 from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_learning_rate
@@ -51,8 +55,14 @@ from sb3_epr.common.compiled_update import (
     compile_kwargs,
     lerp_polyak,
 )
-from sb3_epr.common.buffers import DictHistoryReplayBuffer, HistoryReplayBuffer, HistoryReplayBufferSamples
+from sb3_epr.common.buffers import (
+    DictHistoryReplayBuffer,
+    HistoryReplayBuffer,
+    HistoryReplayBufferSamples,
+    check_env_values,
+)
 from sb3_epr.common.history import HistoryState, HistoryWindow
+from sb3_epr.common.vec_env import watch_subproc_workers
 from sb3_epr.epr.policies import (
     CnnPolicy,
     EPRPolicy,
@@ -157,6 +167,60 @@ class _TrainLogs:
             logger.record("train/bonus_max", bonuses.max().item())
 
 
+class _LastFiniteState:
+    """
+    A copy of the tensors that a ``train()`` call changes (parameters, buffers, optimizer states), taken before the
+    call, so that the call can be undone in place when it turns them non-finite (the compiled step keeps working
+    on the same tensors). It holds one preallocated copy, refreshed with one ``_foreach_copy_`` per call.
+
+    :param tensors: the tensors to keep (parameters, buffers, ``log_ent_coef``)
+    :param optimizers: the optimizers whose state to keep (a state created during the call is dropped on restore)
+    """
+
+    def __init__(self, tensors: list[th.Tensor], optimizers: list[th.optim.Optimizer]):
+        self.optimizers = optimizers
+        self.sources: list[th.Tensor] = []
+        self.copies: list[th.Tensor] = []
+        self.n_checked = 0
+        self.known_states: list[set[int]] = []
+        self.capture(tensors)
+
+    def capture(self, tensors: list[th.Tensor]) -> None:
+        """Copy ``tensors`` and the optimizers' current states (reusing the copies of the previous capture)."""
+        self.known_states = [{id(param) for param in optimizer.state} for optimizer in self.optimizers]
+        states = [
+            value
+            for optimizer in self.optimizers
+            for state in optimizer.state.values()
+            for value in state.values()
+            if isinstance(value, th.Tensor)
+        ]
+        sources = [tensor.detach() for tensor in [*tensors, *states]]
+        self.n_checked = len(tensors)  # Adam's states turn non-finite only with the parameters: these are checked
+        same = len(sources) == len(self.sources) and all(a is b for a, b in zip(sources, self.sources, strict=True))
+        if not same:
+            self.sources = sources
+            self.copies = [source.clone() for source in sources]
+            return
+        with th.no_grad():
+            th._foreach_copy_(self.copies, self.sources)
+
+    def all_finite(self, extra: list[th.Tensor]) -> bool:
+        """Whether ``extra`` (e.g. the losses) and the kept floating tensors are finite: one host read."""
+        floating = [source for source in self.sources[: self.n_checked] if source.is_floating_point()]
+        norms = [th.stack(th._foreach_norm(floating))] if floating else []
+        values = [value.detach().reshape(-1).float() for value in [*extra, *norms]]
+        return bool(th.isfinite(th.cat(values)).all()) if values else True
+
+    def restore(self) -> None:
+        """Put the copied values back in place, and drop the optimizer states created since the capture."""
+        with th.no_grad():
+            th._foreach_copy_(self.sources, self.copies)
+        for optimizer, known in zip(self.optimizers, self.known_states, strict=True):
+            for param in [param for param in optimizer.state if id(param) not in known]:
+                del optimizer.state[param]
+
+
 class _Identity:
     """A dataset object remembered by identity (learn_offline() reuses its buffer when it is passed again)."""
 
@@ -191,6 +255,39 @@ def _frozen(*modules: nn.Module) -> Iterator[None]:
             param.requires_grad_(True)
 
 
+def _temporary_name(final: pathlib.Path) -> str:
+    """The name of a temporary file for ``final``: hidden, with the writer's pid (to tell stale ones apart)."""
+    return f".{final.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
+
+
+def _remove_stale_temporaries(final: pathlib.Path) -> None:
+    """
+    Remove the temporary files that earlier saves of ``final`` left behind when they were killed: those of a
+    process that no longer runs (or of an older naming without a pid). A save in progress elsewhere is left alone.
+    """
+    pattern = re.compile(rf"^\.{re.escape(final.name)}\.(?:(\d+)\.)?[0-9a-f]{{32}}\.tmp$")
+    try:
+        candidates = list(final.parent.iterdir())
+    except OSError:
+        return
+    for candidate in candidates:
+        match = pattern.match(candidate.name)
+        if match is None:
+            continue
+        pid = int(match.group(1)) if match.group(1) else None
+        if pid is not None and pid != os.getpid():
+            try:
+                os.kill(pid, 0)
+                continue  # its writer still runs
+            except ProcessLookupError:
+                pass
+            except PermissionError:
+                continue  # a running process of another user
+        elif pid == os.getpid():
+            continue  # another save of this process, in progress (a thread)
+        candidate.unlink(missing_ok=True)
+
+
 def _atomic_write(
     path: str | pathlib.Path | io.BufferedIOBase, suffix: str, write: Callable[[pathlib.Path | io.BufferedIOBase], None]
 ) -> None:
@@ -198,17 +295,28 @@ def _atomic_write(
     Run ``write`` on a temporary file next to ``path`` (SB3's naming: ``.<suffix>`` added when the path has none),
     flush it to disk, then ``os.replace`` it onto the final path. On any error the temporary file is removed and the
     file at ``path``, if any, is left as it was. Streams are written directly.
+
+    As SB3's plain write would: a symbolic link at ``path`` is written through (its target is replaced), and a file
+    that this process may not write raises a ``PermissionError``. Temporary files left by killed saves of the same
+    path are removed.
     """
     if not isinstance(path, str | pathlib.Path):
         write(path)
         return
+    if str(path) == "":
+        raise ValueError(f"path must name a file to save to (e.g. 'model.zip'), got {path!r}")
     final = pathlib.Path(path)
     if final.suffix == "":
         final = final.with_name(f"{final.name}.{suffix}")
+    if final.is_symlink():
+        final = pathlib.Path(os.path.realpath(final))  # write through the link, as open() would
     if final.is_dir():
         raise IsADirectoryError(f"Cannot save to {final}: it is a folder")
+    if final.exists() and not os.access(final, os.W_OK):
+        raise PermissionError(errno.EACCES, f"Cannot save to {final}: the file is not writable (as SB3's save)", str(final))
     final.parent.mkdir(parents=True, exist_ok=True)
-    temporary = final.with_name(f".{final.name}.{uuid.uuid4().hex}.tmp")
+    _remove_stale_temporaries(final)
+    temporary = final.with_name(_temporary_name(final))
     try:
         write(temporary)
         with open(temporary, "rb+") as written:
@@ -226,30 +334,57 @@ def _policy_module(data: dict[str, Any]) -> str:
     return policy_class.get("__module__", "?") if isinstance(policy_class, dict) else "?"
 
 
+# The files of an EPR archive besides "data" (saved by _get_torch_save_params), and the integer fields of "data"
+_REQUIRED_ARCHIVE_FILES = ("policy.pth", "actor.optimizer.pth", "policy.critic_optimizer.pth", "policy.model_optimizer.pth")
+_INTEGER_FIELDS = ("history_length", "embedding_dim", "n_random_features", "n_extra_negatives", "representation_updates")
+
+
+def _read_archive(archive: zipfile.ZipFile, what: Any) -> dict[str, Any]:
+    """The ``data`` of an SB3 archive, after checking every member's CRC (a damaged file is named)."""
+    damaged = archive.testzip()
+    if damaged is not None:
+        raise ValueError(f"{what} is damaged: its member {damaged!r} fails its CRC check (the file was corrupted)")
+    data = json.loads(archive.read("data"))
+    if not isinstance(data, dict):
+        raise ValueError(f"{what}: its 'data' member is not a JSON object")
+    data["__archive_files__"] = archive.namelist()
+    return data
+
+
 def _check_epr_file(path: str | pathlib.Path | io.BufferedIOBase) -> None:
     """Raise a clear error if ``path`` is not a model saved by EPR (before SB3 tries to rebuild it)."""
     what = path if isinstance(path, str | pathlib.Path) else "the given stream"
     try:
         if isinstance(path, str | pathlib.Path):
+            if str(path) == "":
+                raise ValueError(f"path must name a saved model (e.g. 'model.zip'), got {path!r}")
             candidate = pathlib.Path(path)
             if not candidate.exists() and candidate.with_suffix(".zip").exists():
                 candidate = candidate.with_suffix(".zip")
             if not candidate.exists():
                 raise FileNotFoundError(f"No EPR model at {path} (nor {path}.zip)")
             with zipfile.ZipFile(candidate) as archive:
-                data = json.loads(archive.read("data"))
+                data = _read_archive(archive, what)
         else:
             start = path.tell()
             with zipfile.ZipFile(path) as archive:  # type: ignore[arg-type]
-                data = json.loads(archive.read("data"))
+                data = _read_archive(archive, what)
             path.seek(start)
-    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError) as error:
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError, zlib.error, EOFError) as error:
         raise ValueError(f"{what} is not a model saved by EPR.save() (not an SB3 zip archive: {error})") from error
     policy_class = json.dumps(data.get("policy_class", ""))
     if "history_length" not in data or "sb3_epr" not in policy_class:
         raise ValueError(
             f"{what} is an SB3 archive but not an EPR model (its policy comes from {_policy_module(data)!r}"
             " and it has no history_length). Load it with the algorithm class that saved it."
+        )
+    for field in _INTEGER_FIELDS:
+        if field in data and (isinstance(data[field], bool) or not isinstance(data[field], int)):
+            raise ValueError(f"{what}: the field {field!r} of its 'data' must be an integer, got {data[field]!r}")
+    missing = [name for name in _REQUIRED_ARCHIVE_FILES if name not in data["__archive_files__"]]
+    if missing:
+        raise ValueError(
+            f"{what} lacks {missing} (the parameters and optimizer states of the policy): it is incomplete"
         )
 
 
@@ -405,6 +540,15 @@ class EPR(OffPolicyAlgorithm):
             tau=tau,
             random_action_prob=random_action_prob,
             target_update_interval=target_update_interval,
+            gamma=gamma,
+            energy_lambda=energy_lambda,
+            learning_rate=learning_rate,
+            model_learning_rate=model_learning_rate,
+            ent_coef=ent_coef,
+            target_entropy=target_entropy,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            learning_starts=learning_starts,
         )
         super().__init__(
             policy,
@@ -472,6 +616,7 @@ class EPR(OffPolicyAlgorithm):
             raise ValueError("compile_update does not support use_sde=True (gSDE); use the eager step")
         self.compile_update = compile_update
         self._compiled_update: CompiledUpdate | None = None  # built at the first train() call
+        self._last_finite_state: _LastFiniteState | None = None  # the state before the current train() call
         is_int = isinstance(diagnostics_interval, int | np.integer) and not isinstance(diagnostics_interval, bool)
         if not is_int or diagnostics_interval < 0:
             raise ValueError(f"diagnostics_interval must be an integer >= 0 (0: no diagnostics), got {diagnostics_interval!r}")
@@ -482,11 +627,19 @@ class EPR(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ checks
     @staticmethod
-    def _check_arguments(**values: Any) -> None:
+    def _check_arguments(**values: Any) -> None:  # noqa: C901
+        """Refuse, naming the argument and the expected range, what would fail later or train into NaN."""
+
+        def is_int(value: Any) -> bool:
+            return not isinstance(value, bool) and isinstance(value, int | np.integer)
+
+        def is_number(value: Any) -> bool:
+            return not isinstance(value, bool) and isinstance(value, int | float | np.integer | np.floating)
+
         positive_ints = ("history_length", "embedding_dim", "n_random_features", "buffer_size", "batch_size")
         for name in positive_ints:
             value = values[name]
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            if not is_int(value) or value < 1:
                 extra = " (1 is the MDP case)" if name == "history_length" else ""
                 raise ValueError(f"{name} must be a positive integer{extra}, got {value!r}")
         if int(values["representation_updates"]) < 1:
@@ -495,13 +648,66 @@ class EPR(OffPolicyAlgorithm):
             raise ValueError(f"n_extra_negatives must be >= 0, got {values['n_extra_negatives']!r}")
         if int(values["target_update_interval"]) < 1:
             raise ValueError(f"target_update_interval must be >= 1, got {values['target_update_interval']!r}")
+        if not is_int(values["learning_starts"]) or values["learning_starts"] < 0:
+            raise ValueError(f"learning_starts must be an integer >= 0, got {values['learning_starts']!r}")
+        if not is_int(values["gradient_steps"]) or values["gradient_steps"] < -1:
+            raise ValueError(
+                f"gradient_steps must be an integer >= 0, or -1 (as many as env steps collected), got "
+                f"{values['gradient_steps']!r}"
+            )
+        train_freq = values["train_freq"]
+        frequency, unit = train_freq if isinstance(train_freq, tuple) and len(train_freq) == 2 else (train_freq, "step")
+        if not is_int(frequency) or frequency < 1 or unit not in ("step", "episode"):
+            raise ValueError(
+                f"train_freq must be a positive integer or a tuple (positive integer, 'step' or 'episode'), got "
+                f"{train_freq!r}"
+            )
+        finite = ("normalization_coef", "energy_lambda", "gamma", "tau", "model_tau", "random_action_prob")
+        for name in finite:
+            if not is_number(values[name]) or not np.isfinite(values[name]):
+                raise ValueError(f"{name} must be a finite number, got {values[name]!r}")
         if values["normalization_coef"] < 0:
             raise ValueError(f"normalization_coef (alpha) must be >= 0, got {values['normalization_coef']!r}")
-        for name in ("tau", "model_tau"):
-            if not 0.0 < values[name] <= 1.0:
-                raise ValueError(f"{name} must be in (0, 1], got {values[name]!r}")
+        if not 0.0 <= values["gamma"] <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {values['gamma']!r}")
+        if not 0.0 <= values["tau"] <= 1.0:
+            raise ValueError(f"tau must be in [0, 1] (0: the target critic heads never move), got {values['tau']!r}")
+        if not 0.0 < values["model_tau"] <= 1.0:
+            raise ValueError(f"model_tau must be in (0, 1], got {values['model_tau']!r}")
         if not 0.0 <= values["random_action_prob"] <= 1.0:
             raise ValueError(f"random_action_prob must be in [0, 1], got {values['random_action_prob']!r}")
+        for name in ("learning_rate", "model_learning_rate"):
+            value = values[name]
+            if not callable(value) and (not is_number(value) or not np.isfinite(value) or value < 0):
+                raise ValueError(f"{name} must be a finite number >= 0 or a schedule (a callable), got {value!r}")
+        EPR._check_ent_coef(values["ent_coef"], values["target_entropy"])
+
+    @staticmethod
+    def _check_ent_coef(ent_coef: Any, target_entropy: Any) -> None:
+        """``ent_coef``: ``"auto"``, ``"auto_<init>"`` with init > 0, or a finite number >= 0; ``target_entropy``:
+        ``"auto"`` or a finite number."""
+        expected = "'auto', 'auto_<initial value > 0>' (e.g. 'auto_0.1') or a finite number >= 0"
+        if isinstance(ent_coef, str):
+            init = ent_coef[len("auto_") :] if ent_coef.startswith("auto_") else None
+            if ent_coef != "auto" and init is None:
+                raise ValueError(f"ent_coef must be {expected}, got {ent_coef!r}")
+            if init is not None:
+                try:
+                    value = float(init)
+                except ValueError:
+                    value = float("nan")
+                if not np.isfinite(value) or value <= 0:
+                    raise ValueError(f"ent_coef must be {expected}, got {ent_coef!r}")
+        elif isinstance(ent_coef, bool) or not isinstance(ent_coef, int | float | np.integer | np.floating) or not (
+            np.isfinite(ent_coef) and ent_coef >= 0
+        ):
+            raise ValueError(f"ent_coef must be {expected}, got {ent_coef!r}")
+        if not (target_entropy == "auto" or (
+            not isinstance(target_entropy, bool | str)
+            and isinstance(target_entropy, int | float | np.integer | np.floating)
+            and np.isfinite(target_entropy)
+        )):
+            raise ValueError(f"target_entropy must be 'auto' or a finite number, got {target_entropy!r}")
 
     def _check_action_space(self) -> None:
         action_space = getattr(self, "action_space", None)
@@ -521,31 +727,26 @@ class EPR(OffPolicyAlgorithm):
                 f"EPR needs a HistoryReplayBuffer (it samples history windows), got {self.replay_buffer_class.__name__}"
             )
         self.replay_buffer_kwargs = {**self.replay_buffer_kwargs, "history_length": self.history_length}
-        if "optimizer_kwargs" not in self.policy_kwargs and self.device.type in ("cpu", "cuda"):
-            # Fused Adam: one kernel per step instead of a loop over the parameters (faster updates, most at the
-            # paper's sizes); pass optimizer_kwargs={} in policy_kwargs to opt out
-            self.policy_kwargs = {**self.policy_kwargs, "optimizer_kwargs": {"fused": True}}
-        self.policy_kwargs = {
-            **self.policy_kwargs,
-            "history_length": self.history_length,
-            "embedding_dim": self.embedding_dim,
-            "n_random_features": self.n_random_features,
-            "energy_lambda": self.energy_lambda,
-            "critic_trains_encoder": self.critic_trains_encoder,
-            "model_learning_rate": self.model_learning_rate,
-        }
         if self.policy_kwargs.get("encoder_per_head") and getattr(self, "_has_elliptical_bonus", False):
             raise ValueError(
                 "policy_kwargs encoder_per_head=True does not work with the elliptical bonus (bonus_coef > 0): Sigma "
                 "is built on one phi; use bonus_coef=0 or the shared f"
             )
-        super()._setup_model()
+        # The policy is built with the user's policy_kwargs plus the algorithm-level ones; self.policy_kwargs keeps
+        # (and saves) only the user's, so that load(path, policy_kwargs=...) accepts the kwargs the model was made with
+        user_policy_kwargs = self.policy_kwargs
+        self.policy_kwargs = {**user_policy_kwargs, **self._algorithm_policy_kwargs(user_policy_kwargs)}
+        try:
+            super()._setup_model()
+        finally:
+            self.policy_kwargs = user_policy_kwargs
         self._create_aliases()
         if getattr(self, "_has_elliptical_bonus", False):
             # Sigma = lambda_b I until a ConfidenceBonusCallback builds it (or load() fills in the saved one)
             self._elliptical_bonus = EllipticalBonus(self.n_random_features, self.bonus_ridge, device=self.device)
         self.model_lr_schedule = FloatSchedule(self.model_learning_rate)
         self._compiled_update = None  # rebuilt on the new modules at the next train() call
+        self._last_finite_state = None
         if self.target_entropy == "auto":
             self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr,arg-type]
         else:
@@ -562,6 +763,26 @@ class EPR(OffPolicyAlgorithm):
         else:
             self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
 
+    def _algorithm_policy_kwargs(self, user_policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+        """
+        The policy arguments that come from EPR's own arguments (they override the user's ``policy_kwargs``).
+
+        :param user_policy_kwargs: the ``policy_kwargs`` given by the user
+        """
+        extra: dict[str, Any] = {
+            "history_length": self.history_length,
+            "embedding_dim": self.embedding_dim,
+            "n_random_features": self.n_random_features,
+            "energy_lambda": self.energy_lambda,
+            "critic_trains_encoder": self.critic_trains_encoder,
+            "model_learning_rate": self.model_learning_rate,
+        }
+        if "optimizer_kwargs" not in user_policy_kwargs and self.device.type in ("cpu", "cuda"):
+            # Fused Adam: one kernel per step instead of a loop over the parameters (faster updates, most at the
+            # paper's sizes); pass optimizer_kwargs={} in policy_kwargs to opt out
+            extra["optimizer_kwargs"] = {"fused": True}
+        return extra
+
     def _create_aliases(self) -> None:
         self.actor = self.policy.actor
         self.critic = self.policy.critic
@@ -576,9 +797,20 @@ class EPR(OffPolicyAlgorithm):
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
         env_resets = reset_num_timesteps or self._last_obs is None
-        total_timesteps, callback = super()._setup_learn(
-            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
-        )
+        replay_buffer = getattr(self, "replay_buffer", None)
+        if env_resets and replay_buffer is not None:
+            # The episodes in the buffer end here, cut (truncated): with optimize_memory_usage their next
+            # observations must be kept aside before the first step of the new episodes overwrites them
+            replay_buffer.truncate_episodes()
+        with warnings.catch_warnings():
+            # SB3 warns that it marks the last stored step done when optimize_memory_usage is on; EPR's buffer
+            # already ended that episode exactly (truncate_episodes above)
+            warnings.filterwarnings("ignore", message="The last trajectory in the replay buffer will be truncated")
+            total_timesteps, callback = super()._setup_learn(
+                total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+            )
+        if env_resets:
+            self._check_observations(self._last_obs, "reset observation")  # type: ignore[arg-type]
         if env_resets or self._rollout_window is None:
             # A new episode starts in every env: the buffer must not join it to the previous step
             self.replay_buffer.start_new_episodes()
@@ -624,11 +856,50 @@ class EPR(OffPolicyAlgorithm):
         dones: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
+        if np.any(dones):  # new_obs holds the first observation of the next episode there (auto-reset)
+            self._check_observations(new_obs, "reset observation", np.asarray(dones, dtype=bool))
+        self._warn_if_large_rewards(reward)
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         assert self._rollout_window is not None
         # The window moves on with the executed action; it restarts where an episode ended (new_obs is then
         # the first observation of the next episode, VecEnv resets automatically)
         self._rollout_window.push(buffer_action, new_obs, dones)
+
+    @staticmethod
+    def _check_observations(obs: np.ndarray | dict[str, np.ndarray], what: str, envs: np.ndarray | None = None) -> None:
+        """
+        Refuse NaN, inf and values beyond float32's range in observations of the env, as the buffer does.
+
+        :param obs: the observations of all envs
+        :param what: what they are, for the message
+        :param envs: which envs to check (boolean, all if None)
+        """
+        items = obs.items() if isinstance(obs, dict) else [("obs", obs)]
+        for key, value in items:
+            value = np.asarray(value)
+            if envs is not None and value.ndim > 0 and len(value) == len(envs):
+                value = np.where(envs.reshape((-1,) + (1,) * (value.ndim - 1)), value, 0)
+            check_env_values(f"{what} '{key}'", value)
+
+    # Rewards beyond this magnitude are warned about once per model (the critic's loss grows as their square)
+    large_reward_threshold: ClassVar[float] = 1e6
+    _warned_large_rewards: bool = False
+
+    def _warn_if_large_rewards(self, reward: np.ndarray) -> None:
+        """Warn once per model when a reward (as the critic sees it) exceeds :attr:`large_reward_threshold`."""
+        if self._warned_large_rewards or not np.size(reward):
+            return
+        largest = float(np.max(np.abs(np.asarray(reward, dtype=np.float64))))
+        if largest > self.large_reward_threshold:
+            self._warned_large_rewards = True
+            warnings.warn(
+                f"A reward of magnitude {largest:.3g} reached EPR (more than {self.large_reward_threshold:.0e}): the "
+                "critic's TD loss grows as its square, and training is likely to be slow or unstable. Scale the "
+                "rewards, e.g. with stable_baselines3.common.vec_env.VecNormalize(env, norm_reward=True) "
+                "(this warning is shown once per model).",
+                UserWarning,
+                stacklevel=2,
+            )
 
     def predict(  # type: ignore[override]
         self,
@@ -684,14 +955,21 @@ class EPR(OffPolicyAlgorithm):
         beta_arg: float | th.Tensor = beta
         if compile_kwargs(self.compile_update) is not None:
             step, beta_arg = self._compiled_step(), self._compiled_beta.fill_(beta)
+        self._keep_finite_state()
         logs = _TrainLogs()
-        for gradient_step in range(gradient_steps):
-            for _ in range(self.representation_updates - 1):  # extra (f, g) updates on eq. 18 (eager)
-                logs.add("representation_loss", self.representation_step(self.sample_batch(self.batch_size)))
-            data = self.sample_batch(batch_size)
-            extra = self.sample_extra_negatives()
-            update_heads = gradient_step % self.target_update_interval == 0
-            logs.extend(step(data, extra, update_heads, mode, beta_arg))
+        gradient_step = 0
+        try:
+            for gradient_step in range(gradient_steps):
+                for _ in range(self.representation_updates - 1):  # extra (f, g) updates on eq. 18 (eager)
+                    logs.add("representation_loss", self.representation_step(self.sample_batch(self.batch_size)))
+                data = self.sample_batch(batch_size)
+                extra = self.sample_extra_negatives()
+                update_heads = gradient_step % self.target_update_interval == 0
+                logs.extend(step(data, extra, update_heads, mode, beta_arg))
+        except ValueError as error:  # torch's distributions refuse NaN parameters before any loss exists
+            self._stop_if_non_finite(error, gradient_step)
+            raise
+        self._check_finite_updates(logs, gradient_steps)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         logs.record(self.logger)
@@ -760,6 +1038,79 @@ class EPR(OffPolicyAlgorithm):
             if self.critic_trains_encoder:
                 values["f_grad_norm_td"] = diagnostics.gradient_norm(soft_q_loss(q, target_q), f_parameters)
         return values
+
+    def _state_tensors(self) -> tuple[list[th.Tensor], list[th.optim.Optimizer]]:
+        """The tensors and optimizers that a train() call changes."""
+        tensors = [*self.policy.parameters(), *self.policy.buffers()]
+        if self.log_ent_coef is not None:
+            tensors.append(self.log_ent_coef)
+        if self._elliptical_bonus is not None:
+            tensors.extend(self._elliptical_bonus.buffers())
+        optimizers = [self.policy.model_optimizer, self.policy.critic_optimizer, self.actor.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        return tensors, optimizers
+
+    def _keep_finite_state(self) -> None:
+        """Copy the state that the coming train() call changes, to restore it if the call turns it non-finite."""
+        tensors, optimizers = self._state_tensors()
+        keeper = self._last_finite_state
+        if keeper is None or keeper.optimizers != optimizers:
+            self._last_finite_state = _LastFiniteState(tensors, optimizers)
+        else:
+            keeper.capture(tensors)
+
+    def _check_finite_updates(self, logs: _TrainLogs, gradient_steps: int) -> None:
+        """
+        After the updates of a train() call: if a loss or a parameter is NaN or inf, restore the parameters (and
+        optimizer states) of before the call, the last finite ones, and raise a ``FloatingPointError`` naming the
+        loss and the update. One host read per call.
+
+        :param logs: the call's logged losses
+        :param gradient_steps: the number of updates of the call
+        """
+        keeper = self._last_finite_state
+        assert keeper is not None
+        losses = [value for values in logs.values.values() for value in values]
+        if keeper.all_finite(losses):
+            return
+        keeper.restore()
+        first, last = self._n_updates + 1, self._n_updates + gradient_steps
+        culprit = f"the parameters became non-finite in updates {first} to {last}"
+        for name, values in logs.values.items():
+            bad = [index for index, value in enumerate(values) if not bool(th.isfinite(value).all())]
+            if bad:
+                per_update = max(len(values) // max(gradient_steps, 1), 1)
+                update = first + bad[0] // per_update
+                culprit = f"train/{name} became {float(values[bad[0]].reshape(-1)[0])} at update {update}"
+                break
+        raise FloatingPointError(
+            f"EPR stopped: {culprit}. The parameters and optimizer states were restored to their values after "
+            f"update {first - 1}, the last finite ones (save() writes those). Common causes: observations or "
+            "rewards of a huge magnitude (normalize them, e.g. with VecNormalize), or too large learning rates."
+        )
+
+    def _stop_if_non_finite(self, error: ValueError, gradient_step: int) -> None:
+        """
+        A ``ValueError`` raised inside a train() call: if it comes from NaN or inf (torch's check of the actor's
+        distribution, or parameters that are no longer finite), restore the state of before the call and raise a
+        ``FloatingPointError`` naming the update; otherwise return (the caller re-raises the error).
+
+        :param error: the error
+        :param gradient_step: the index of the failing update inside the call
+        """
+        keeper = self._last_finite_state
+        assert keeper is not None
+        if "invalid values" not in str(error) and keeper.all_finite([]):
+            return
+        keeper.restore()
+        update = self._n_updates + gradient_step + 1
+        raise FloatingPointError(
+            f"EPR stopped: the actor's action distribution received NaN or inf at update {update} (from the "
+            f"observations or the parameters). The parameters and optimizer states were restored to their values "
+            f"after update {self._n_updates}, the last finite ones (save() writes those). Common causes: observations "
+            "or rewards of a huge magnitude (normalize them, e.g. with VecNormalize), or too large learning rates."
+        ) from error
 
     def gradient_step(
         self,
@@ -1194,9 +1545,13 @@ class EPR(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfEPR:
-        """SB3's ``learn``; the bonus, if any, is optimistic (UCB: r + beta b)."""
+        """
+        SB3's ``learn``; the bonus, if any, is optimistic (UCB: r + beta b). With a ``SubprocVecEnv``, a worker
+        that dies raises a :class:`~sb3_epr.common.vec_env.SubprocWorkerError` naming its env index (instead of a
+        hang), and the VecEnv is closed (see :func:`~sb3_epr.common.vec_env.watch_subproc_workers`).
+        """
         self._offline_source = None  # the buffer now also holds collected transitions
-        with self.bonus_mode_scope("optimistic"):
+        with self.bonus_mode_scope("optimistic"), watch_subproc_workers(self.env):
             return super().learn(
                 total_timesteps=total_timesteps,
                 callback=callback,
@@ -1301,8 +1656,9 @@ class EPR(OffPolicyAlgorithm):
     # ------------------------------------------------------------------ saving
     def _excluded_save_params(self) -> list[str]:
         excluded = ["actor", "critic", "critic_target", "_rollout_window", "_elliptical_bonus", "_offline_source"]
-        excluded += ["_compiled_update", "_compiled_adam", "_compiled_beta"]  # rebuilt at train()
+        excluded += ["_compiled_update", "_compiled_adam", "_compiled_beta", "_last_finite_state"]  # rebuilt at train()
         excluded += ["_previous_predict_without_state", "_warned_predict_without_state"]  # per model, not saved
+        excluded += ["_warned_large_rewards"]
         return [*super()._excluded_save_params(), *excluded]
 
     def save(
@@ -1330,6 +1686,20 @@ class EPR(OffPolicyAlgorithm):
         :param path: where to save (``.pkl`` is added when the path has no suffix), or an open binary stream
         """
         _atomic_write(path, "pkl", super().save_replay_buffer)
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """
+        Load a replay buffer saved by ``save_replay_buffer``, after checking that it fits the model: a
+        :class:`HistoryReplayBuffer` with the model's history length, spaces and number of envs. A buffer that
+        does not fit raises a clear error and the model keeps its current buffer.
+
+        :param path: the pickle file (``.pkl`` is added when the path has no suffix), or an open binary stream
+        :param truncate_last_traj: unused (for HER in SB3; EPR ends the stored episodes when the env is reset)
+        """
+        buffer = load_from_pkl(path, self.verbose)
+        check_buffer_fits(buffer, self, online=True)
+        buffer.device = self.device  # the saved device may not exist here (as SB3 does)
+        self.replay_buffer = buffer
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "policy.critic_optimizer", "policy.model_optimizer"]
