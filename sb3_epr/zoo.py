@@ -1,12 +1,18 @@
 """
 rl-zoo3 launcher for EPR.
 
-    python -m sb3_epr.zoo train    --algo epr --env Pendulum-v1 [any rl-zoo3 train flag]
-    python -m sb3_epr.zoo enjoy    --algo epr --env Pendulum-v1 -f logs [any rl-zoo3 enjoy flag]
-    python -m sb3_epr.zoo optimize --algo epr --env Pendulum-v1 --n-trials 20 [--storage URL --study-name NAME]
+    python -m sb3_epr.zoo train           --algo epr --env Pendulum-v1 [any rl-zoo3 train flag]
+    python -m sb3_epr.zoo enjoy           --algo epr --env Pendulum-v1 -f logs [any rl-zoo3 enjoy flag]
+    python -m sb3_epr.zoo optimize        --algo epr --env Pendulum-v1 --n-trials 20 [--storage URL --study-name NAME]
+    python -m sb3_epr.zoo record_video    --algo epr --env Pendulum-v1 -f logs -n 1000
+    python -m sb3_epr.zoo record_training --algo epr --env Pendulum-v1 -f logs -n 500
+    python -m sb3_epr.zoo push_to_hub     --algo epr --env Pendulum-v1 -f logs -orga USER [--no-upload] [--local-cache]
+    python -m sb3_epr.zoo load_from_hub   --algo epr --env Pendulum-v1 -f logs -orga USER
+    python -m sb3_epr.zoo plot_train      --algo epr sac --env Pendulum-v1 -f logs [--save-figure train.png]
+    python -m sb3_epr.zoo all_plots       --algos epr sac --env Pendulum-v1 -f logs [--save-figure evals.png]
 
-(also installed as the console script ``sb3-epr-zoo``). Before handing over to ``rl_zoo3.train.train`` or
-``rl_zoo3.enjoy.enjoy`` unchanged, it
+(also installed as the console script ``sb3-epr-zoo``; ``python -m sb3_epr.zoo --help`` lists the commands). Before
+handing over to rl-zoo3's own script, it
 
 - imports :mod:`sb3_epr`, which registers the package's env ids (and rl-zoo3's classic ``NoVel`` ids);
 - registers :class:`sb3_epr.EPR` as ``rl_zoo3.ALGOS["epr"]``, and its Optuna sampler and converter
@@ -16,16 +22,26 @@ rl-zoo3 launcher for EPR.
   ``zoo_configs/epr.yml`` (rl-zoo3 ships no ``epr.yml``);
 - resolves ``--conf-file NAME`` to a shipped config when ``NAME`` is not a file: ``epr_paper``, ``epr_paper.yml``,
   ``zoo_configs/epr_paper.yml`` and ``benchmark/sac`` all name files of :data:`CONFIG_DIR`, from any directory;
-- ``optimize`` is ``train --optimize-hyperparameters``.
+- ``optimize`` is ``train --optimize-hyperparameters``;
+- for the commands that render (``record_video``, ``record_training``, ``push_to_hub``) on Linux, sets
+  ``MUJOCO_GL=egl`` (headless) when it is unset.
 
+``train``, ``enjoy``, ``optimize`` and ``record_video`` run rl-zoo3's scripts unchanged, and so do ``plot_train`` and
+``all_plots`` (the launcher adds ``--save-figure PATH``, and ``plot_train`` takes several algorithms and draws them in
+one figure). ``record_training``, ``push_to_hub`` and ``load_from_hub`` take rl-zoo3's arguments but run this
+package's versions (:mod:`sb3_epr.videos`, :mod:`sb3_epr.hub`): rl-zoo3's call a system ``ffmpeg`` and a
+``python -m rl_zoo3.record_video`` that does not know EPR, and write a model card for any algorithm.
 Every other algorithm of rl-zoo3 works through the launcher as it does through ``python -m rl_zoo3.train``.
 """
 
 import argparse
+import contextlib
+import os
 import pathlib
+import runpy
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 try:
@@ -46,7 +62,20 @@ from sb3_epr import EPR
 from sb3_epr.hyperparams import convert_epr_params, sample_epr_params
 
 ALGO_NAME = "epr"
-COMMANDS = ("train", "enjoy", "optimize")
+# command -> what it does (the first line of ``--help``)
+COMMANDS: dict[str, str] = {
+    "train": "train an agent (rl_zoo3.train)",
+    "enjoy": "run a trained agent (rl_zoo3.enjoy)",
+    "optimize": "search hyper-parameters with Optuna (rl_zoo3.train --optimize-hyperparameters)",
+    "record_video": "record an MP4 of a trained agent (rl_zoo3.record_video)",
+    "record_training": "record the checkpoints, best and final model of a run into one MP4 (sb3_epr.videos)",
+    "push_to_hub": "build the Hugging Face Hub repository of a trained agent and upload it (sb3_epr.hub)",
+    "load_from_hub": "download an agent from the Hugging Face Hub into a log folder (sb3_epr.hub)",
+    "plot_train": "plot the training episodes' returns of one or more algorithms (rl_zoo3.plots.plot_train)",
+    "all_plots": "plot and tabulate the evaluations of one or more algorithms (rl_zoo3.plots.all_plots)",
+}
+# the commands that render an env: MUJOCO_GL=egl (headless) unless it is set
+RENDERING_COMMANDS = ("record_video", "record_training", "push_to_hub")
 CONFIG_SUFFIXES = (".yml", ".yaml")
 
 
@@ -155,31 +184,105 @@ def _zoo_arguments(command: str, arguments: list[str]) -> list[str]:
     return arguments
 
 
+def usage() -> str:
+    """:return: the launcher's help text: its commands, one per line"""
+    width = max(map(len, COMMANDS))
+    lines = [f"  {name:<{width}}  {text}" for name, text in COMMANDS.items()]
+    return (
+        f"usage: python -m sb3_epr.zoo {{{','.join(COMMANDS)}}} [arguments]\n\n"
+        "rl-zoo3's scripts with EPR registered as --algo epr (the default).\n\ncommands:\n"
+        + "\n".join(lines)
+        + "\n\n`python -m sb3_epr.zoo COMMAND --help` lists the arguments of a command."
+    )
+
+
+def choose_headless_rendering() -> None:
+    """On Linux, set ``MUJOCO_GL=egl`` (offscreen, a GPU or Mesa) when it is unset, before an env renders."""
+    if sys.platform.startswith("linux"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+@contextlib.contextmanager
+def script_argv(program: str, arguments: Sequence[str]) -> Iterator[None]:
+    """
+    Let a script's ``argparse`` read ``arguments``: ``sys.argv`` is ``[program, *arguments]`` inside, restored after.
+
+    :param program: the program name shown in the script's messages
+    :param arguments: the script's arguments
+    """
+    saved = sys.argv
+    sys.argv = [program, *arguments]
+    try:
+        yield
+    finally:
+        sys.argv = saved
+
+
+def run_zoo_module(module: str, command: str, arguments: Sequence[str]) -> None:
+    """
+    Run an rl-zoo3 script whose code sits under ``if __name__ == "__main__"`` (``rl_zoo3.record_video``), as
+    ``python -m module arguments`` would, in this process (where EPR is registered).
+
+    :param module: the script's module
+    :param command: the launcher's command (its name in ``--help`` messages)
+    :param arguments: the script's arguments
+    """
+    with script_argv(f"sb3_epr.zoo {command}", arguments):
+        runpy.run_module(module, run_name="__main__", alter_sys=False)
+
+
+def _script(command: str) -> Callable[[list[str]], Any]:
+    """:return: the function that runs ``command`` on its (already completed) arguments"""
+    if command == "enjoy":
+        from rl_zoo3.enjoy import enjoy
+
+        return lambda arguments: _call(enjoy, command, arguments)
+    if command in ("train", "optimize"):
+        from rl_zoo3.train import train
+
+        return lambda arguments: _call(train, command, arguments)
+    if command == "record_video":
+        return lambda arguments: run_zoo_module("rl_zoo3.record_video", command, arguments)
+    if command == "record_training":
+        from sb3_epr import videos
+
+        return videos.record_training
+    if command in ("push_to_hub", "load_from_hub"):
+        from sb3_epr import hub
+
+        return hub.push_to_hub if command == "push_to_hub" else hub.load_from_hub
+    from sb3_epr import plots
+
+    return plots.plot_train if command == "plot_train" else plots.all_plots
+
+
+def _call(script: Callable[[], Any], command: str, arguments: Sequence[str]) -> None:
+    """Run an rl-zoo3 script function that reads ``sys.argv`` on ``arguments``."""
+    with script_argv(f"sb3_epr.zoo {command}", arguments):
+        script()
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """
     Run an rl-zoo3 script with EPR registered.
 
-    :param argv: ``[command, *rl-zoo3 arguments]`` with command among ``train``, ``enjoy``, ``optimize``
-        (default: ``sys.argv[1:]``)
+    :param argv: ``[command, *arguments]`` with command one of :data:`COMMANDS` (default: ``sys.argv[1:]``);
+        ``--help`` prints the commands
     """
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] in (["-h"], ["--help"]):
+        print(usage())
+        return
     if not argv or argv[0] not in COMMANDS:
-        raise SystemExit(
-            f"usage: python -m sb3_epr.zoo {{{','.join(COMMANDS)}}} [rl-zoo3 arguments]\n"
-            f"got {argv[:1] or 'no command'}; run e.g. `python -m sb3_epr.zoo train --help` for rl-zoo3's flags"
-        )
-    command, arguments = argv[0], _zoo_arguments(argv[0], argv[1:])
-    register_epr(enjoy=command == "enjoy")
-    if command == "enjoy":
-        from rl_zoo3.enjoy import enjoy as script
-    else:
-        from rl_zoo3.train import train as script
-    saved_argv = sys.argv
-    sys.argv = [f"sb3_epr.zoo {command}", *arguments]
-    try:
-        script()
-    finally:
-        sys.argv = saved_argv
+        raise SystemExit(f"{usage()}\n\ngot {argv[:1] or 'no command'}")
+    command, arguments = argv[0], argv[1:]
+    if command in ("train", "enjoy", "optimize", "record_video", "record_training", "push_to_hub", "load_from_hub"):
+        arguments = _zoo_arguments(command, arguments)
+    # the scripts that load a trained agent use the loader without a replay buffer
+    register_epr(enjoy=command not in ("train", "optimize"))
+    if command in RENDERING_COMMANDS:
+        choose_headless_rendering()
+    _script(command)(arguments)
 
 
 if __name__ == "__main__":
