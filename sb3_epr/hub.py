@@ -210,7 +210,7 @@ python -m sb3_epr.zoo push_to_hub --algo {algo} --env {env_id} -f logs/ -orga {o
 ## Hyperparameters
 
 ```python
-{pformat(hyperparams)}
+{pformat(dict(hyperparams))}
 ```
 """
     if env_kwargs:
@@ -218,7 +218,7 @@ python -m sb3_epr.zoo push_to_hub --algo {algo} --env {env_id} -f logs/ -orga {o
 ## Environment Arguments
 
 ```python
-{pformat(env_kwargs)}
+{pformat(dict(env_kwargs))}
 ```
 """
     return card, metadata
