@@ -15,6 +15,19 @@ from benchmarks.protocol import RunResult, final_score
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# Ray waits a fixed 30 s for its raylet to register; on a loaded machine that start can time out. The grid itself is
+# not at fault then, and no run has started: start it again, a few times.
+RAY_START_TIMED_OUT = "timed out during startup"
+RAY_START_TRIES = 4
+
+
+def run_grid(command: list[str], cwd: pathlib.Path, env: dict[str, str], timeout: float) -> subprocess.CompletedProcess:
+    """Run a grid command; retry it when only the local Ray instance's start timed out."""
+    for _ in range(RAY_START_TRIES):
+        result = subprocess.run(command, cwd=cwd, capture_output=True, text=True, env=env, timeout=timeout)
+        if result.returncode == 0 or RAY_START_TIMED_OUT not in result.stdout + result.stderr:
+            return result
+    return result
 
 
 def test_grid_skips_mdp_envs_for_pomdp_only_algos():
@@ -87,6 +100,7 @@ def test_docs_page_blocks_are_replaced_one_at_a_time(tmp_path):
     assert page.read_text() == text  # nothing written when the block is missing
 
 
+@pytest.mark.slow
 def test_two_run_grid_on_local_ray(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text(f"# title\n\n{compare.README_START}\nold\n{compare.README_END}\n\nafter\n")
@@ -99,8 +113,9 @@ def test_two_run_grid_on_local_ray(tmp_path):
     ]  # fmt: skip
     env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}  # a local instance
     env["OMP_NUM_THREADS"] = "1"
+    env["RAY_USAGE_STATS_ENABLED"] = "0"  # no usage report at start-up
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])  # run from tmp_path
-    first = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, env=env, timeout=400)
+    first = run_grid(command, tmp_path, env, timeout=1200)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     assert "2 runs in the grid, 0 already done, 2 to run" in first.stdout
     assert "Started a local Ray instance" in first.stdout + first.stderr
@@ -131,7 +146,7 @@ def test_two_run_grid_on_local_ray(tmp_path):
 
     # resume: nothing is recomputed, the stored runs are reused as they are
     stored = {p.name: p.read_text() for p in (out / "runs").glob("*.json")}
-    second = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, env=env, timeout=200)
+    second = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, env=env, timeout=600)
     assert second.returncode == 0, second.stderr[-3000:]
     assert "2 runs in the grid, 2 already done, 0 to run" in second.stdout
     assert "Started a local Ray instance" not in second.stdout + second.stderr
@@ -140,7 +155,7 @@ def test_two_run_grid_on_local_ray(tmp_path):
     # --stored-only: a grid that is not finished (seed 1 never ran) is summarised from its stored runs, nothing runs
     at = command.index("--seeds")
     partial = [*command[:at], "--seeds", "0", "1", *command[at + 2 :]]
-    third = subprocess.run([*partial, "--stored-only"], cwd=tmp_path, capture_output=True, text=True, env=env, timeout=200)
+    third = subprocess.run([*partial, "--stored-only"], cwd=tmp_path, capture_output=True, text=True, env=env, timeout=600)
     assert third.returncode == 0, third.stderr[-3000:]
     assert "4 runs in the grid, 2 already done, 2 to run" in third.stdout and "not running the 2 missing runs" in third.stdout
     assert "Started a local Ray instance" not in third.stdout + third.stderr

@@ -4,11 +4,13 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def run_tool(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
+def run_tool(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
 def test_ruff_check_passes():
@@ -16,6 +18,8 @@ def test_ruff_check_passes():
     assert result.returncode == 0, result.stdout + result.stderr
 
 
+@pytest.mark.slow
 def test_mypy_passes(tmp_path):
-    result = run_tool("mypy", "sb3_epr", "--cache-dir", str(tmp_path / "mypy_cache"))
+    # a cold cache: about 45 s on an idle 2-core machine, several times that next to other jobs
+    result = run_tool("mypy", "sb3_epr", "--cache-dir", str(tmp_path / "mypy_cache"), timeout=1800)
     assert result.returncode == 0, result.stdout + result.stderr
