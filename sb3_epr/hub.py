@@ -293,6 +293,7 @@ def build_repository(
     deterministic: bool = True,
     n_eval_episodes: int = 10,
     video_length: int | None = 1000,
+    model_path: str | os.PathLike | None = None,
 ) -> pathlib.Path:
     """
     Build the repository folder that ``push_to_hub`` uploads, the files of rl-zoo3's ``package_to_hub`` (see the
@@ -311,6 +312,8 @@ def build_repository(
     :param deterministic: deterministic actions for the evaluation and the video
     :param n_eval_episodes: number of evaluation episodes
     :param video_length: length of the replay video in steps; None or 0 for no video
+    :param model_path: the zip the model was loaded from: copied as it is (the model loaded to act has a 1- or
+        2-transition replay buffer, which a re-saved zip would keep); None: ``model.save``
     :return: the repository folder, ``local_repo_path / repo_name``
     """
     from huggingface_hub.repocard import metadata_save
@@ -326,7 +329,10 @@ def build_repository(
     for stale in ("vec_normalize.pkl", "replay.mp4"):
         (folder / stale).unlink(missing_ok=True)
 
-    model.save(folder / repo_name)
+    if model_path is not None:
+        shutil.copyfile(model_path, folder / f"{repo_name}.zip")
+    else:
+        model.save(folder / repo_name)
     with zipfile.ZipFile(folder / f"{repo_name}.zip") as archive:
         archive.extractall(folder / repo_name)
     vec_normalize = unwrap_vec_normalize(eval_env)
@@ -508,6 +514,7 @@ def push_to_hub(argv: Sequence[str]) -> pathlib.Path:
         deterministic=not args.stochastic,
         n_eval_episodes=args.n_eval_episodes,
         video_length=args.n_timesteps if video else None,
+        model_path=model_path,
     )
     repo_id = f"{args.organization}/{repo_name}"
     print(f"Built the repository {repo_id} in {folder}")

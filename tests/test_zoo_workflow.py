@@ -161,8 +161,10 @@ def test_push_to_hub_builds_the_repository_then_load_from_the_local_cache_and_en
     assert expected <= {p.name for p in repo.iterdir()}
     assert (repo / "config.yml").read_text() == (run / "PendulumNoVel-v1" / "config.yml").read_text()
     assert "*.mp4 filter=lfs" in (repo / ".gitattributes").read_text()
+    # the trained zip as it is (not the buffer-free model loaded to evaluate it)
+    assert (repo / "epr-PendulumNoVel-v1.zip").read_bytes() == (run / "PendulumNoVel-v1.zip").read_bytes()
     model = EPR.load(repo / "epr-PendulumNoVel-v1.zip")
-    assert model.history_length == 4 and model.num_timesteps == 200
+    assert model.history_length == 4 and model.num_timesteps == 200 and model.buffer_size == 100_000
     check_video(repo / "replay.mp4", 100, (500, 500))
 
     # the model card: EPR, the paper, the window, the mask, the evaluation, the hyper-parameters
