@@ -194,6 +194,7 @@ from huggingface_sb3 import load_from_hub
 from stable_baselines3.common.evaluation import evaluate_policy
 from sb3_epr import EPR
 
+# the zip is a pickle: load_from_hub asks for TRUST_REMOTE_CODE=True in the environment
 checkpoint = load_from_hub("{repo_id}", "{repo_name}.zip")
 model = EPR.load(checkpoint, buffer_size=2)  # acting needs no replay buffer
 print(evaluate_policy(model, gym.make("{env_id}"), n_eval_episodes=10))  # passes the history window for you
