@@ -6,8 +6,8 @@ state) with a history window of L = 4, for 6,000 env steps, less than a third of
 benchmark (which took 489.5 to 1199.8 s each with one torch thread on this project's shared 2-core VM). In the
 learning benchmark (``benchmarks/results/learning/runs/*__PendulumNoVel-v1__*.json``, 3 seeds, 5 evaluation
 episodes) EPR at these defaults scored -153.9, -169.6 and -170.9 at 6,000 steps (-1163.9, -845.9 and -873.6 at
-4,000), where SAC without history scored -955.4, -1083.8 and -1308.1. The evaluation passes the window (``state``) back to ``predict``, as
-``evaluate_policy`` does.
+4,000), where SAC without history scored -955.4, -1083.8 and -1308.1. The evaluation passes the window (``state``)
+back to ``predict``, as ``evaluate_policy`` does.
 
     python -m sb3_epr.quickstart --env PendulumNoVel-v1 --history-length 4 --steps 20000
     python -m sb3_epr.quickstart --env Pendulum-v1 --history-length 1
