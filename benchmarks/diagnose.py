@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.compare import load_run
+from benchmarks.compare import load_run, update_readme
 from benchmarks.protocol import RunResult, arguments, markdown_table, write_json, write_text
 
 # the columns of the table and the panels of the figure, in the order a reader checks them
@@ -83,7 +83,7 @@ def plot(runs: dict[str, list[dict[str, float]]], path: pathlib.Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    parser = arguments(__doc__, required=("out",))
+    parser = arguments(__doc__, required=("out",), docs_page=None, docs_block="diagnose")
     parser.add_argument("runs", nargs="+", type=pathlib.Path, help="run files of benchmarks.compare --diagnostics")
     args = parser.parse_args(argv)
     runs: dict[str, list[dict[str, float]]] = {}
@@ -96,6 +96,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     write_text(args.out / "diagnose.md", table)
     write_json(args.out / "diagnose.json", {"command": command, "runs": runs})
     plot(runs, args.out / "diagnose.png")
+    if args.docs_page is not None:
+        update_readme(args.docs_page, table, args.docs_block)
     print(table)
     print(f"wrote {args.out / 'diagnose.json'}, {args.out / 'diagnose.md'}, {args.out / 'diagnose.png'}")
     return {"runs": runs}
