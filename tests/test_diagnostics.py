@@ -156,3 +156,27 @@ def test_compare_passes_the_callback_to_rl_zoo3_and_diagnose_reports_it(tmp_path
     assert table.count("\n| 50 |") + table.count("\n| 100 |") == 2
     with pytest.raises(ValueError, match="no diagnostics"):
         diagnose.run_rows(RunResult("epr", "PendulumNoVel-v1", 0, [50], [-900.0]))
+
+
+def test_critic_encoder_grad_scale_scales_the_td_gradient_into_f() -> None:
+    from sb3_epr.epr.epr import scale_gradient
+
+    x = th.tensor([1.0, -2.0], requires_grad=True)
+    y = scale_gradient(x, 0.25)
+    assert th.equal(y, x)  # the forward pass is exact
+    y.sum().backward()
+    assert th.equal(x.grad, th.full((2,), 0.25))
+    assert scale_gradient(x, 1.0) is x
+    norms = {}
+    for scale in (1.0, 0.1):
+        model = EPR("MlpPolicy", "Pendulum-v1", seed=2, critic_encoder_grad_scale=scale, **SMALL)
+        model.learn(100)
+        data = model.sample_batch(32)
+        norms[scale] = (model, data)
+    full, small = norms[1.0], norms[0.1]
+    # on the same weights and batch, the diagnostic reads a 10 times smaller TD gradient
+    small[0].policy.load_state_dict(full[0].policy.state_dict())
+    ratio = small[0].diagnose(full[1])["f_grad_norm_td"] / full[0].diagnose(full[1])["f_grad_norm_td"]
+    assert ratio == pytest.approx(0.1, rel=1e-4)
+    with pytest.raises(ValueError, match="critic_encoder_grad_scale"):
+        EPR("MlpPolicy", "Pendulum-v1", critic_encoder_grad_scale=0.0)

@@ -103,6 +103,17 @@ def soft_td_target(
     return rewards + (1 - dones) * gamma * (next_q - ent_coef * next_log_prob)
 
 
+def scale_gradient(tensor: th.Tensor, scale: float) -> th.Tensor:
+    """
+    ``tensor`` in the forward pass (exactly), with its gradient multiplied by ``scale`` in the backward pass:
+    ``stop_gradient(x) + scale * (x - stop_gradient(x))``; ``scale == 1`` returns ``tensor`` itself.
+    """
+    if scale == 1.0:
+        return tensor
+    detached = tensor.detach()
+    return detached + scale * (tensor - detached)
+
+
 def soft_q_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
     """
     The critic loss of SAC summed over the heads: ``1/2 sum_j mean_b (Q_j(x_b, a_b) - y_b)^2``.
@@ -458,6 +469,9 @@ class EPR(OffPolicyAlgorithm):
     :param diagnostics_interval: with ``verbose >= 1``, log :meth:`diagnose` (contrastive accuracy, eq. 18's terms,
         phi's effective rank, the gradient norms into f, the twin heads' gap) as ``train/`` keys every this many
         gradient steps, on the last batch (0: never). It is read-only and leaves training unchanged
+    :param critic_encoder_grad_scale: with ``critic_trains_encoder=True``, the factor in (0, 1] on the gradient
+        that the TD loss sends into f (1: the full joint gradient; the forward pass is unchanged). Eq. 18's
+        gradient is not scaled; a small factor keeps f mostly predictive when the TD gradient would dominate it
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -471,6 +485,7 @@ class EPR(OffPolicyAlgorithm):
     critic: RandomFeatureCritic
     critic_target: RandomFeatureCritic
     diagnostics_interval: int = 500  # also the value of models saved before the argument existed
+    critic_encoder_grad_scale: float = 1.0  # idem
 
     def __init__(
         self,
@@ -521,6 +536,7 @@ class EPR(OffPolicyAlgorithm):
         bonus_schedule: str = "constant",
         compile_update: bool | dict[str, Any] = False,
         diagnostics_interval: int = 500,
+        critic_encoder_grad_scale: float = 1.0,
     ):
         # Checks every bonus argument before anything is built
         BonusSettings(
@@ -621,6 +637,10 @@ class EPR(OffPolicyAlgorithm):
         if not is_int or diagnostics_interval < 0:
             raise ValueError(f"diagnostics_interval must be an integer >= 0 (0: no diagnostics), got {diagnostics_interval!r}")
         self.diagnostics_interval = int(diagnostics_interval)
+        scale = critic_encoder_grad_scale
+        if isinstance(scale, bool) or not isinstance(scale, int | float) or not 0.0 < float(scale) <= 1.0:
+            raise ValueError(f"critic_encoder_grad_scale must be a number in (0, 1], got {scale!r}")
+        self.critic_encoder_grad_scale = float(scale)
 
         if _init_setup_model:
             self._setup_model()
@@ -991,7 +1011,8 @@ class EPR(OffPolicyAlgorithm):
           (its positive mean direction dominates it), ``phi_effective_rank_centered`` the same of phi minus its batch
           mean, and ``f_effective_rank`` that of f~;
         - ``f_grad_norm_td`` and ``f_grad_norm_representation``: the norms of the gradients that the TD loss and
-          eq. 18 send into f (the TD one is 0 when ``critic_trains_encoder=False``);
+          eq. 18 send into f (the TD one after ``critic_encoder_grad_scale``, and 0 when
+          ``critic_trains_encoder=False``);
         - ``q_mean``, ``q_target_mean`` and ``q_head_gap``: the mean Q(x_t, a_t) of the heads, the mean TD target (no
           bonus) and the mean |Q_1 - Q_2| between the first two heads (how much clipped double Q clips);
         - ``ent_coef``: SAC's entropy coefficient alpha_ent.
@@ -1014,7 +1035,7 @@ class EPR(OffPolicyAlgorithm):
             loss = (-positive + self.normalization_coef * log_partition.pow(2)).mean()
             ent_coef = self.ent_coef_tensor if self.log_ent_coef is None else th.exp(self.log_ent_coef.detach())
             target_q = self.td_target(data, next_history, ent_coef, None, "none", 0.0)
-            phi = policy.phi(f_normalized)
+            phi = policy.phi(scale_gradient(f_normalized, self.critic_encoder_grad_scale))
             q = self.critic(phi)
             f_parameters = list(policy.history_encoder.parameters())
             rows = th.arange(len(energies), device=self.device)  # row i's own o_{t+1} is negative i
@@ -1142,7 +1163,9 @@ class EPR(OffPolicyAlgorithm):
         with th.no_grad():
             phi_target = self.policy.phi_of(history, data.actions, target=True) if self._reads_target_phi(mode) else None
         target_q = self.td_target(data, next_history, ent_coef, phi_target, mode, beta, logs)
-        phi = self.policy.phi(f_normalized) if self.critic_trains_encoder else phi_target
+        phi: th.Tensor | None = phi_target
+        if self.critic_trains_encoder:
+            phi = self.policy.phi(scale_gradient(f_normalized, self.critic_encoder_grad_scale))
         assert phi is not None
         critic_loss = soft_q_loss(self.critic(phi), target_q)
         self.representation_and_critic_step(representation_loss + critic_loss)
