@@ -383,11 +383,11 @@ def _check_epr_file(path: str | pathlib.Path | io.BufferedIOBase) -> None:
             path.seek(start)
     except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError, zlib.error, EOFError) as error:
         raise ValueError(f"{what} is not a model saved by EPR.save() (not an SB3 zip archive: {error})") from error
-    policy_class = json.dumps(data.get("policy_class", ""))
-    if "history_length" not in data or "sb3_epr" not in policy_class:
+    missing_fields = [name for name in ("history_length", "n_random_features", "embedding_dim") if name not in data]
+    if missing_fields:  # EPR's own attributes, saved by every EPR model (whatever its EPRPolicy subclass)
         raise ValueError(
-            f"{what} is an SB3 archive but not an EPR model (its policy comes from {_policy_module(data)!r}"
-            " and it has no history_length). Load it with the algorithm class that saved it."
+            f"{what} is an SB3 archive but not an EPR model: its data has no {', '.join(missing_fields)} (its policy "
+            f"comes from {_policy_module(data)!r}). Load it with the algorithm class that saved it."
         )
     for field in _INTEGER_FIELDS:
         if field in data and (isinstance(data[field], bool) or not isinstance(data[field], int)):
