@@ -1,0 +1,56 @@
+"""Training options that change the update schedule, and a small learning-threshold test (SB3's test_identity)."""
+
+import torch as th
+from stable_baselines3.common.envs import IdentityEnvBox
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_epr import EPR
+
+TINY = dict(learning_starts=32, batch_size=16, embedding_dim=8, n_random_features=16,
+            policy_kwargs=dict(net_arch=dict(pi=[16], f=[16], g=[16], qf=[8])))
+
+
+def adam_steps(optimizer: th.optim.Optimizer) -> int:
+    return int(next(iter(optimizer.state.values()))["step"])
+
+
+def test_representation_updates_step_f_and_g_more_often() -> None:
+    model = EPR("MlpPolicy", "Pendulum-v1", seed=0, representation_updates=3, **TINY)
+    model.learn(32 + 10)
+    critic_steps = adam_steps(model.policy.critic_optimizer)
+    assert critic_steps == model._n_updates == 10
+    assert adam_steps(model.policy.model_optimizer) == 3 * critic_steps  # 2 extra eq. 18 steps per update
+
+
+def test_target_update_interval_holds_the_target_heads() -> None:
+    """As in SAC, the interval counts the gradient steps of one train() call (here 4 per call, every 4 env steps)."""
+
+    def heads_equal(model: EPR) -> bool:
+        pairs = zip(model.critic.parameters(), model.critic_target.parameters(), strict=True)
+        return all(th.equal(a, b) for a, b in pairs)
+
+    schedule = dict(tau=1.0, train_freq=4, gradient_steps=4)
+    every = EPR("MlpPolicy", "Pendulum-v1", seed=0, target_update_interval=1, **schedule, **TINY)
+    every.learn(32 + 8)
+    assert every._n_updates == 8 and heads_equal(every)  # tau = 1: the targets are the heads after each update
+    held = EPR("MlpPolicy", "Pendulum-v1", seed=0, target_update_interval=2, **schedule, **TINY)
+    held.learn(32 + 8)
+    assert held._n_updates == 8 and not heads_equal(held)  # copied after steps 0 and 2 of a call, not after 3
+
+
+def test_use_sde_trains() -> None:
+    model = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=2, seed=0, use_sde=True, sde_sample_freq=4, **TINY)
+    before = [p.clone() for p in model.actor.parameters()]
+    model.learn(32 + 20)
+    assert any(not th.equal(a, b) for a, b in zip(before, model.actor.parameters(), strict=True))
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())
+
+
+def test_learns_the_identity_box() -> None:
+    """SB3's test_identity for continuous actions: reward 1 per step for an action within eps of the observation."""
+    env = IdentityEnvBox(eps=0.5, ep_length=10)
+    model = EPR("MlpPolicy", env, gamma=0.5, seed=1, learning_starts=200, batch_size=64, embedding_dim=16,
+                n_random_features=64, policy_kwargs=dict(net_arch=dict(pi=[64], f=[64], g=[64], qf=[32])))
+    model.learn(2500)
+    mean, _ = evaluate_policy(model, IdentityEnvBox(eps=0.5, ep_length=10), n_eval_episodes=20)
+    assert mean >= 9.0, mean  # 10 is every step right; a random policy gets about 2.5
