@@ -163,3 +163,17 @@ def test_learning_rate_schedule_does_not_recompile(small_kwargs):
     critic_lr = model._compiled_adam.learning_rate("critic")
     assert float(critic_lr) == pytest.approx(5e-4) == model.policy.critic_optimizer.param_groups[0]["lr"]
     assert counters["stats"]["unique_graphs"] == graphs  # no new graph for the new learning rate
+
+
+def test_set_parameters_rebuilds_the_compiled_step(small_kwargs):
+    """set_parameters replaces the optimizers' state: the next train() builds the compiled step again, on it."""
+    model = _model(small_kwargs, True)
+    first = model._compiled_update
+    assert model.update_is_compiled and first is not None
+    donor = EPR("MlpPolicy", "Pendulum-v1", seed=1, **small_kwargs)
+    donor.learn(small_kwargs["learning_starts"] + 5)
+    model.set_parameters(donor.get_parameters())
+    model.train(1, model.batch_size)
+    assert model._compiled_update is not first and model.update_is_compiled
+    step = next(iter(model.policy.critic_optimizer.state.values()))["step"]
+    assert float(step) == 5 + 1  # the donor's 5 Adam steps, then this one: the compiled step updates the new state

@@ -167,6 +167,7 @@ def test_optimize_journal_storage_and_load_trial(tmp_path, monkeypatch):
     assert config["policy_kwargs"]["net_arch"] == NET_ARCHS[study.trials[1].params["net_arch"]]
 
 
+@pytest.mark.slow
 def test_two_workers_share_one_rdb_study(tmp_path):
     url = f"sqlite:///{tmp_path / 'study.db'}"
     command = zoo_command(
