@@ -10,14 +10,8 @@ from stable_baselines3.common.logger import configure
 
 from sb3_epr import EPR
 from sb3_epr.epr.diagnostics import DiagnosticsCallback, discounted_returns, effective_rank, gradient_norm, q_bias
+from tests.conftest import SMALL
 
-SMALL = dict(
-    learning_starts=64,
-    batch_size=32,
-    embedding_dim=8,
-    n_random_features=16,
-    policy_kwargs=dict(net_arch=dict(pi=[16], f=[16], g=[16], qf=[8])),
-)
 
 
 def parameters_of(model: EPR) -> th.Tensor:

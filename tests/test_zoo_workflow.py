@@ -97,6 +97,7 @@ def test_record_video_of_a_pixel_agent(tmp_path):
     arguments = ["--env", "FetchReachPixelsImage-v4", "-f", str(tmp_path / "logs"), "-n", "20", "-o", str(videos)]
     zoo.main(["record_video", *arguments])
     (video,) = videos.glob("*.mp4")
+    assert video.name == "final-model-epr-FetchReachPixelsImage-v4-step-0-to-step-20.mp4"
     check_video(video, 20, (36, 36))  # the env's own frames, from the saved env_kwargs
 
 
