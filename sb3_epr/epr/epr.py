@@ -1032,7 +1032,7 @@ class EPR(OffPolicyAlgorithm):
             f_normalized = policy.embed_history(history, data.actions)
             g_positive, g_negatives = self.next_observation_embeddings(data.next_observations)
             positive, log_partition, energies = energy_terms(f_normalized, g_positive, g_negatives, self.energy_lambda)
-            loss = (-positive + self.normalization_coef * log_partition.pow(2)).mean()
+            loss = representation_loss(f_normalized, g_positive, g_negatives, self.energy_lambda, self.normalization_coef)
             ent_coef = self.ent_coef_tensor if self.log_ent_coef is None else th.exp(self.log_ent_coef.detach())
             target_q = self.td_target(data, next_history, ent_coef, None, "none", 0.0)
             phi = policy.phi(scale_gradient(f_normalized, self.critic_encoder_grad_scale))
