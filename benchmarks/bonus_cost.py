@@ -39,7 +39,7 @@ def measure(n: int, updates: int, rounds: int, refresh_interval: int, paper: boo
                 **sizes)
     model.learn(1001)  # fills the buffer with 1001 transitions
     callback = ConfidenceBonusCallback(bonus_coef=1.0)
-    with model.bonus_mode_scope("optimistic"):  # train() by hand, as learn() runs it (UCB)
+    with model.bonus_state.mode_scope("optimistic"):  # train() by hand, as learn() runs it (UCB)
         callback.init_callback(model)  # attaches Sigma to the model, beta = 1
         rebuilds = []
         for _ in range(3):
@@ -54,7 +54,7 @@ def measure(n: int, updates: int, rounds: int, refresh_interval: int, paper: boo
             # paired blocks, the order alternating from round to round so that drifts cancel
             order = ("plain", "bonus") if round_index % 2 == 0 else ("bonus", "plain")
             for name in order:
-                model.set_bonus_beta(betas[name])
+                model.bonus_state.set_beta(betas[name])
                 times[name].append(timed_train(model, updates))
     ratios = np.array(times["bonus"]) / np.array(times["plain"])
     t_plain, t_bonus = float(np.median(times["plain"])), float(np.median(times["bonus"]))

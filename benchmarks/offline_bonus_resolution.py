@@ -30,7 +30,7 @@ from benchmarks.offline import ENV_ID, behaviour_dataset  # the same dataset bui
 from benchmarks.protocol import arguments, evaluate, print_table, write_json
 from benchmarks.speed import PAPER_EPR  # the paper's network sizes
 from sb3_epr import EPR
-from sb3_epr.common.bonus import OptimismBonusCallback
+from sb3_epr.common.bonus import ConfidenceBonusCallback
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 
@@ -40,7 +40,7 @@ def resolution(model: EPR, beta: float, states: int, grid_size: int) -> dict:
     """b, Q and Q^ over an action grid at dataset states, against the data's own action (1-D actions)."""
     policy = model.policy
     data = model.replay_buffer.sample(states)
-    callback = OptimismBonusCallback(bonus_coef=1.0)  # only to rebuild Sigma with the current target f
+    callback = ConfidenceBonusCallback(bonus_coef=1.0)  # only to rebuild Sigma with the current target f
     callback.init_callback(model)
     callback.refresh()
     assert callback.bonus is not None
@@ -49,8 +49,8 @@ def resolution(model: EPR, beta: float, states: int, grid_size: int) -> dict:
     actor_actions = model.actor(policy.actor_input(history), deterministic=True)[:, 0]
     histories = history.repeat_interleave(grid_size, 0)
     actions = grid.repeat(states).reshape(-1, 1)
-    bonus = callback.bonus(policy.phi(policy.embed_history(histories, actions, target=True))).reshape(states, -1)
-    q = model.critic(policy.phi(policy.embed_history(histories, actions))).min(dim=1).values.reshape(states, -1)
+    bonus = callback.bonus(policy.phi(histories, actions, target=True)).reshape(states, -1)
+    q = model.critic(policy.phi(histories, actions)).min(dim=1).values.reshape(states, -1)
     q_hat = q - beta * bonus
     data_actions = data.actions[:, 0]
 
@@ -65,7 +65,7 @@ def resolution(model: EPR, beta: float, states: int, grid_size: int) -> dict:
         data_action_scale=float(data_actions.abs().mean()),
         grid_step=float(grid[1] - grid[0]),
         bonus_spread=float((bonus.max(1).values - bonus.min(1).values).mean()),
-        bonus_at_data_mean=float(callback.bonus(policy.phi(policy.embed_history(history, data.actions, True))).mean()),
+        bonus_at_data_mean=float(callback.bonus(policy.phi(history, data.actions, target=True)).mean()),
         q_spread=float((q.max(1).values - q.min(1).values).mean()),
     )
 

@@ -19,14 +19,14 @@ What every benchmark shares: one evaluation protocol, one result schema, the sta
 import argparse
 import dataclasses
 import json
-import os
 import pathlib
-import tempfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from sb3_epr.common.atomic_files import atomic_write
 
 FINAL_EVALS = 4  # the paper scores a run by the mean of its last 4 evaluations
 
@@ -167,24 +167,14 @@ def save_results(path: pathlib.Path, runs: dict[str, RunResult], summary: Any, *
 
 def write_text(path: pathlib.Path, text: str) -> pathlib.Path:
     """
-    Write ``text`` to ``path`` atomically: into a temporary file of the same folder, flushed to disk, then renamed
-    over ``path`` (a reader, or a run killed mid-write, sees the old file or the new one, never half of one).
+    Write ``text`` to ``path`` atomically with :func:`sb3_epr.common.atomic_files.atomic_write` (a reader, or a run
+    killed mid-write, sees the old file or the new one, never half of one).
 
     :param path: the file (its folder is created)
     :param text: the content
     :return: ``path``
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "w") as file:
-            file.write(text)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        pathlib.Path(temporary).unlink(missing_ok=True)
-        raise
+    atomic_write(path, None, lambda target: pathlib.Path(target).write_text(text))  # type: ignore[arg-type]
     return path
 
 

@@ -9,8 +9,9 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_epr import EPR
-from sb3_epr.common.bonus import BonusSettings, ConfidenceBonusCallback, EllipticalBonus, OptimismBonusCallback
-from sb3_epr.epr.epr import soft_actor_loss, soft_q_loss, soft_td_target
+from sb3_epr.common.bonus import BonusSettings, ConfidenceBonusCallback, EllipticalBonus
+from sb3_epr.common.update_steps import EagerSteps
+from sb3_epr.epr.losses import soft_actor_loss, soft_q_loss, soft_td_target
 
 
 def numpy_bonus(phi_data: np.ndarray, ridge: float, phi: np.ndarray) -> np.ndarray:
@@ -78,7 +79,6 @@ def test_bad_bonus_arguments_raise_before_training():
         ConfidenceBonusCallback(refresh_interval=0)
     with pytest.raises(ValueError, match="bonus_schedule"):
         BonusSettings(schedule="sometimes")
-    assert OptimismBonusCallback is ConfidenceBonusCallback  # the old name still imports
 
 
 def _trained(small_kwargs, **kwargs):
@@ -110,13 +110,13 @@ def test_td_target_by_hand_in_each_mode(small_kwargs, mode):
     assert weight == 1.0 and len(stored_phi) == model.replay_buffer.stored_size() == 150
     data, history, next_history = _batch_and_windows(model)
     with th.no_grad():
-        phi_target = policy.phi_of(history, data.actions, target=True)
+        phi_target = policy.phi(history, data.actions, target=True)
         th.manual_seed(11)
         target = model.td_target(data, next_history, ent_coef, phi_target, mode, beta).numpy()[:, 0]
         th.manual_seed(11)  # the same a' ~ pi(. | x_{t+1})
         next_actions, next_log_prob = model.actor.action_log_prob(policy.actor_input(next_history))
         next_q = policy.q_values(next_history, next_actions, target_encoder=True, target_critic=True).min(dim=1).values
-        phi_next = policy.phi_of(next_history, next_actions, target=True).double().numpy()
+        phi_next = policy.phi(next_history, next_actions, target=True).double().numpy()
     rewards, not_done = data.rewards.numpy()[:, 0], 1 - data.dones.numpy()[:, 0]
     next_v = next_q.numpy() - 0.1 * next_log_prob.numpy()
     bonus_t = numpy_bonus(stored_phi, model.bonus_ridge, phi_target.double().numpy())
@@ -146,11 +146,11 @@ def test_actor_gradient_under_the_lcb_carries_minus_beta_grad_b(small_kwargs):
 
     def gradient(mode):
         actions = (th.rand(len(history), 1, generator=th.Generator().manual_seed(5)) * 2 - 1).requires_grad_(True)
-        model.actor_loss(history, actions, log_prob, ent_coef, mode, beta).backward()
+        model.actor_loss(EagerSteps({}), history, actions, log_prob, ent_coef, mode, beta).backward()
         return actions.grad
 
     actions = (th.rand(len(history), 1, generator=th.Generator().manual_seed(5)) * 2 - 1).requires_grad_(True)
-    mean_bonus = bonus(policy.phi_of(history.detach(), actions, target=True), differentiable=True).mean()
+    mean_bonus = bonus(policy.phi(history.detach(), actions, target=True), differentiable=True).mean()
     (grad_b,) = th.autograd.grad(mean_bonus, actions)
     plain, pessimistic = gradient("none"), gradient("pessimistic")
     # d/da of mean(alpha log pi - (Q - beta b)) = d/da mean(-Q) + beta db/da: the ascent direction carries -beta db/da
@@ -190,7 +190,7 @@ def test_train_fits_the_critic_on_the_td_target(small_kwargs):
         history, next_history = model.encode_windows(data)
         model.actor.action_log_prob(policy.actor_input(history))  # a ~ pi(x_t) comes first in train()
         target = model.td_target(data, next_history, th.tensor(0.1), None, "none", 0.0)
-        expected = float(soft_q_loss(model.critic(policy.phi_of(history, data.actions)), target))
+        expected = float(soft_q_loss(model.critic(policy.phi(history, data.actions)), target))
     np.random.seed(7)
     th.manual_seed(7)
     model.train(gradient_steps=1, batch_size=model.batch_size)
@@ -199,7 +199,7 @@ def test_train_fits_the_critic_on_the_td_target(small_kwargs):
 
 def test_zero_bonus_coef_adds_nothing_and_builds_no_sigma(small_kwargs):
     model = _trained(small_kwargs)
-    assert model.elliptical_bonus is None and model.active_bonus_mode == "none"
+    assert model.elliptical_bonus is None and model.bonus_state.active_mode == "none"
     assert "train/bonus_mean" not in model.logger.name_to_value
     with_bonus = _trained(small_kwargs, bonus_coef=1.0)
     assert with_bonus.elliptical_bonus is not None and with_bonus.elliptical_bonus.n_factorizations >= 1
@@ -212,7 +212,7 @@ class _ModeRecorder(BaseCallback):
         self.modes = set()
 
     def _on_step(self) -> bool:
-        self.modes.add((self.model.bonus_mode, self.model.active_bonus_mode))
+        self.modes.add((self.model.bonus_state.mode, self.model.bonus_state.active_mode))
         return True
 
 
@@ -222,7 +222,7 @@ def test_learn_is_optimistic_and_the_mode_ends_with_the_run(small_kwargs):
     model.learn(120, callback=recorder)
     assert ("optimistic", "optimistic") in recorder.modes
     assert {mode for mode, _ in recorder.modes} == {"optimistic"}
-    assert model.bonus_mode == "none" and model.active_bonus_mode == "none"
+    assert model.bonus_state.mode == "none" and model.bonus_state.active_mode == "none"
 
 
 def test_user_callback_replaces_the_automatic_one_and_schedule_decays(small_kwargs):
@@ -241,7 +241,7 @@ def test_user_callback_replaces_the_automatic_one_and_schedule_decays(small_kwar
     assert recorder.n_rebuilds >= 1 and recorder.bonus is model.elliptical_bonus
     # the user's settings, not the automatic callback's, drove Sigma
     assert model.elliptical_bonus is not None and model.elliptical_bonus.replay_decay == 0.9
-    assert model.bonus_beta == pytest.approx(betas[-1])
+    assert model.bonus_state.beta == pytest.approx(betas[-1])
 
 
 def test_sigma_survives_save_load_exactly(small_kwargs, tmp_path):
@@ -250,7 +250,7 @@ def test_sigma_survives_save_load_exactly(small_kwargs, tmp_path):
     assert bonus is not None and bonus.is_refreshed
     data, history, _ = _batch_and_windows(model)
     with th.no_grad():
-        phi = model.policy.phi_of(history, data.actions, target=True)
+        phi = model.policy.phi(history, data.actions, target=True)
         before = bonus(phi)
     model.save(tmp_path / "model")
     loaded = EPR.load(tmp_path / "model", env=gym.make("Pendulum-v1"), device="cpu")

@@ -60,7 +60,7 @@ def test_one_graph_without_breaks(small_kwargs, mode):
     model = _model(small_kwargs, False, **kwargs)
     model.compile_update = True  # explain() traces the step once (nothing is compiled)
     if mode != "none":
-        model.attach_bonus(model.elliptical_bonus, 0.5)
+        model.bonus_state.attach(model.elliptical_bonus, 0.5)
     step = model._compiled_step()
     explanation = step.explain(
         model.sample_batch(model.batch_size), model.sample_extra_negatives(), True, mode, model._compiled_beta

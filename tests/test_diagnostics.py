@@ -153,7 +153,7 @@ def test_compare_passes_the_callback_to_rl_zoo3_and_diagnose_reports_it(tmp_path
 
 
 def test_critic_encoder_grad_scale_scales_the_td_gradient_into_f() -> None:
-    from sb3_epr.epr.epr import scale_gradient
+    from sb3_epr.epr.losses import scale_gradient
 
     x = th.tensor([1.0, -2.0], requires_grad=True)
     y = scale_gradient(x, 0.25)

@@ -4,7 +4,8 @@ import pytest
 import torch as th
 
 from sb3_epr import EPR
-from sb3_epr.epr.policies import RandomFeatureCritic, random_features, representation_loss
+from sb3_epr.epr.losses import energy_contrastive_loss
+from sb3_epr.epr.policies import RandomFeatureCritic, random_features
 
 SMALL = dict(learning_starts=32, batch_size=16, embedding_dim=8, n_random_features=16)
 ARCH = dict(net_arch=dict(pi=[16], f=[16], g=[16], qf=[8]))
@@ -23,7 +24,7 @@ def test_each_head_reads_its_own_f(tmp_path) -> None:
     q = policy.q_values(history, actions)
     # head j = the shared-phi critic applied to f_j's phi, column j
     for j in range(2):
-        q_j = policy.critic(policy.phi(f_normalized[:, j]))[:, j]
+        q_j = policy.critic(policy.random_features(f_normalized[:, j]))[:, j]
         assert th.allclose(q[:, j], q_j, atol=1e-5)
     model.learn(100)
     values = model.diagnose()
@@ -38,8 +39,8 @@ def test_each_head_reads_its_own_f(tmp_path) -> None:
 def test_per_head_losses_are_the_sum_of_each_heads() -> None:
     f = th.nn.functional.normalize(th.randn(6, 2, 4), dim=-1)
     g = th.randn(6, 4)
-    each = [representation_loss(f[:, j], g, g, 0.1, 0.5) for j in range(2)]
-    assert representation_loss(f, g, g, 0.1, 0.5) == pytest.approx(float(sum(each)), rel=1e-6)
+    each = [energy_contrastive_loss(f[:, j], g, g, 0.1, 0.5) for j in range(2)]
+    assert energy_contrastive_loss(f, g, g, 0.1, 0.5) == pytest.approx(float(sum(each)), rel=1e-6)
     omega = th.randn(16, 4)
     assert th.allclose(random_features(f, omega, 0.1)[:, 1], random_features(f[:, 1], omega, 0.1))
     critic = RandomFeatureCritic(16, 8, n_critics=2)

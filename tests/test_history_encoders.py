@@ -16,13 +16,13 @@ from stable_baselines3 import SAC
 
 from sb3_epr import EPR
 from sb3_epr.common.history_encoders import (
-    FlattenHistoryEncoder,
-    GRUHistoryEncoder,
+    FlattenSequenceEncoder,
+    GRUSequenceEncoder,
     HistoryWrapperExtractor,
-    TransformerHistoryEncoder,
+    TransformerSequenceEncoder,
     WindowEmbedding,
     history_wrapper_layout,
-    make_history_encoder,
+    make_sequence_encoder,
     window_steps,
 )
 
@@ -36,7 +36,7 @@ MASK = th.tensor([[0, 0, 0, 1, 1], [0, 1, 1, 1, 1], [1, 1, 1, 1, 1], [0, 0, 0, 0
 @pytest.mark.parametrize("name", list(SEQUENCE_ENCODERS))
 def test_padded_steps_do_not_change_the_features(name):
     th.manual_seed(0)
-    encoder = make_history_encoder(name, 3, 5, **SEQUENCE_ENCODERS[name])
+    encoder = make_sequence_encoder(name, 3, 5, **SEQUENCE_ENCODERS[name])
     steps = th.randn(4, 5, 3)
     features = encoder(steps, MASK)
     assert features.shape == (4, 8) and th.isfinite(features).all()
@@ -54,7 +54,7 @@ def test_padded_steps_do_not_change_the_features(name):
 
 def test_gru_runs_over_the_valid_suffix_from_a_zero_state():
     th.manual_seed(1)
-    encoder = GRUHistoryEncoder(3, 5, hidden_dim=6)
+    encoder = GRUSequenceEncoder(3, 5, hidden_dim=6)
     steps = th.randn(4, 5, 3)
     features = encoder(steps, MASK)
     for row, first_valid in enumerate([3, 1, 0, 4]):
@@ -67,7 +67,7 @@ def test_gru_runs_over_the_valid_suffix_from_a_zero_state():
 def test_transformer_masks_the_padded_keys():
     """The zeroed padding still has a position embedding: only the key mask keeps it out of the valid steps' view."""
     th.manual_seed(3)
-    encoder = TransformerHistoryEncoder(3, 5, model_dim=8, n_heads=2, n_layers=2)
+    encoder = TransformerSequenceEncoder(3, 5, model_dim=8, n_heads=2, n_layers=2)
     steps = th.randn(4, 5, 3)
     features = encoder(steps, MASK)
     with th.no_grad():
@@ -79,7 +79,7 @@ def test_transformer_masks_the_padded_keys():
 
 def test_transformer_is_causal_and_reads_positions():
     th.manual_seed(2)
-    encoder = TransformerHistoryEncoder(3, 4, model_dim=8, n_heads=2, n_layers=2)
+    encoder = TransformerSequenceEncoder(3, 4, model_dim=8, n_heads=2, n_layers=2)
     steps = th.randn(2, 4, 3)
     mask = th.ones(2, 4)
     # the same step contents in another order give other features (learned positions, not a bag of steps)
@@ -90,7 +90,7 @@ def test_transformer_is_causal_and_reads_positions():
 
 
 def test_flatten_encoder_is_the_masked_window_and_its_mask():
-    encoder = FlattenHistoryEncoder(3, 5)
+    encoder = FlattenSequenceEncoder(3, 5)
     steps = th.randn(4, 5, 3)
     expected = th.cat([(steps * MASK.unsqueeze(-1)).flatten(1), MASK], dim=1)
     assert encoder.features_dim == 20
@@ -98,14 +98,14 @@ def test_flatten_encoder_is_the_masked_window_and_its_mask():
 
 
 def test_bad_encoder_arguments():
-    with pytest.raises(ValueError, match="Unknown history encoder 'lstm'"):
-        make_history_encoder("lstm", 3, 4)
+    with pytest.raises(ValueError, match="Unknown sequence encoder 'lstm'"):
+        make_sequence_encoder("lstm", 3, 4)
     with pytest.raises(ValueError, match="n_heads must divide model_dim"):
-        make_history_encoder("transformer", 3, 4, model_dim=10, n_heads=3)
+        make_sequence_encoder("transformer", 3, 4, model_dim=10, n_heads=3)
     with pytest.raises(ValueError, match="Bad arguments"):
-        make_history_encoder("gru", 3, 4, width=8)
+        make_sequence_encoder("gru", 3, 4, width=8)
     with pytest.raises(ValueError, match=r"expects steps \(B, 4, 3\)"):
-        make_history_encoder("gru", 3, 4)(th.zeros(2, 5, 3), th.ones(2, 5))
+        make_sequence_encoder("gru", 3, 4)(th.zeros(2, 5, 3), th.ones(2, 5))
 
 
 # ---------------------------------------------------------------------------------------------- HistoryWrapper
@@ -187,7 +187,7 @@ def test_sac_with_history_extractors_learns_saves_and_loads(tmp_path):
         )
         model = SAC("MlpPolicy", env, learning_starts=50, batch_size=16, policy_kwargs=policy_kwargs, seed=0)
         model.learn(150)
-        assert isinstance(model.policy.actor.features_extractor.encoder, GRUHistoryEncoder | TransformerHistoryEncoder)
+        assert isinstance(model.policy.actor.features_extractor.encoder, GRUSequenceEncoder | TransformerSequenceEncoder)
         model.save(tmp_path / name)
         loaded = SAC.load(tmp_path / name, device="cpu")
         for key, value in model.policy.state_dict().items():
@@ -222,7 +222,7 @@ def test_sac_gru_config_trains_through_the_launcher(tmp_path):
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     model = SAC.load(tmp_path / "sac" / "PendulumNoVel-v1_1" / "PendulumNoVel-v1.zip", device="cpu")
     extractor = model.policy.critic.features_extractor
-    assert isinstance(extractor, HistoryWrapperExtractor) and isinstance(extractor.encoder, GRUHistoryEncoder)
+    assert isinstance(extractor, HistoryWrapperExtractor) and isinstance(extractor.encoder, GRUSequenceEncoder)
     assert (extractor.obs_dim, extractor.action_dim, extractor.history_length) == (3, 1, 4)
 
 
@@ -244,7 +244,7 @@ def test_window_steps_splits_the_flat_window():
 def test_default_f_is_the_mlp_over_the_window(small_kwargs):
     model = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=3, **small_kwargs)
     f = model.policy.history_encoder
-    assert isinstance(f, th.nn.Sequential) and model.policy.history_encoder_kind == "mlp"
+    assert isinstance(f, th.nn.Sequential) and model.policy.history_encoder_arch == "mlp"
     # 3 observations (3), the 2 actions between them, the mask (3), and a_t
     assert f[0].in_features == 3 * 3 + 2 * 1 + 3 + 1
     with pytest.raises(ValueError, match=r"history_encoder must be one of \['mlp', 'gru', 'transformer'\]"):
@@ -268,7 +268,7 @@ def test_epr_with_a_sequence_encoder_learns_saves_loads_and_predicts(small_kwarg
 
     model.save(tmp_path / "model")
     loaded = EPR.load(tmp_path / "model", env=gym.make("PendulumNoVel-v1"), device="cpu")
-    assert loaded.policy.history_encoder_kind == name and loaded.policy.history_encoder_kwargs == SEQUENCE_ENCODERS[name]
+    assert loaded.policy.history_encoder_arch == name and loaded.policy.history_encoder_kwargs == SEQUENCE_ENCODERS[name]
     state = loaded.policy.state_dict()
     assert state.keys() == policy.state_dict().keys()
     for key, value in policy.state_dict().items():

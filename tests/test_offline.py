@@ -8,7 +8,6 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_epr import EPR
 from sb3_epr.common.bonus import ConfidenceBonusCallback
-from sb3_epr.epr.offline import load_offline_buffer
 
 minari = pytest.importorskip("minari")
 
@@ -85,7 +84,7 @@ def _lcb_q_gap(model: EPR, data, beta: float) -> float:
         for name, actions in (("data", data.actions), ("ood", ood)):
             q[name] = policy.q_values(history, actions).min(dim=1).values
             if beta:
-                q[name] = q[name] - beta * model.elliptical_bonus(policy.phi_of(history, actions, target=True))
+                q[name] = q[name] - beta * model.elliptical_bonus(policy.phi(history, actions, target=True))
     return float((q["data"] - q["ood"]).mean())
 
 
@@ -96,7 +95,7 @@ def test_lcb_lowers_q_on_out_of_distribution_actions(minari_dataset):
         bonus = ConfidenceBonusCallback(bonus_coef=beta) if beta else None
         model.learn_offline(minari_dataset, gradient_steps=400, callback=bonus, log_interval=0)
         if beta:  # Sigma with the final f
-            assert model.elliptical_bonus is not None and model.bonus_beta == beta
+            assert model.elliptical_bonus is not None and model.bonus_state.beta == beta
             model.elliptical_bonus.rebuild(*model.bonus_features_of_buffer(10**6))
         np.random.seed(0)
         data = model.replay_buffer.sample(512)
@@ -135,7 +134,7 @@ def test_windows_identical_to_online_from_saved_buffer_dict_and_npz(small_kwargs
 
     online.save_replay_buffer(tmp_path / "buffer")
     fresh = _online_model(small_kwargs)
-    _assert_same_windows(_all_windows(load_offline_buffer(str(tmp_path / "buffer.pkl"), fresh)), expected)
+    _assert_same_windows(_all_windows(fresh.load_offline_dataset(str(tmp_path / "buffer.pkl"))), expected)
 
     n = buffer.size()
     dones, timeouts = buffer.dones[:n, 0], buffer.timeouts[:n, 0]
@@ -147,9 +146,9 @@ def test_windows_identical_to_online_from_saved_buffer_dict_and_npz(small_kwargs
         terminations=dones & ~timeouts,
         truncations=dones & timeouts,
     )
-    _assert_same_windows(_all_windows(load_offline_buffer(arrays, fresh)), expected)
+    _assert_same_windows(_all_windows(fresh.load_offline_dataset(arrays)), expected)
     np.savez(tmp_path / "data.npz", **arrays)
-    _assert_same_windows(_all_windows(load_offline_buffer(str(tmp_path / "data.npz"), fresh)), expected)
+    _assert_same_windows(_all_windows(fresh.load_offline_dataset(str(tmp_path / "data.npz"))), expected)
 
     # Minari's layout (each episode followed by its final observation) gives the same windows
     ends = np.flatnonzero(dones).tolist() + ([] if dones[n - 1] else [n - 1])
@@ -158,7 +157,7 @@ def test_windows_identical_to_online_from_saved_buffer_dict_and_npz(small_kwargs
         rows += [arrays["observations"][start : end + 1], arrays["next_observations"][end : end + 1]]
         start = end + 1
     layout = {**{k: v for k, v in arrays.items() if k != "next_observations"}, "observations": np.concatenate(rows)}
-    _assert_same_windows(_all_windows(load_offline_buffer(layout, fresh)), expected)
+    _assert_same_windows(_all_windows(fresh.load_offline_dataset(layout)), expected)
 
 
 def _arrays(n=50, obs_dim=3):
@@ -246,7 +245,7 @@ def test_vectorised_load_equals_one_add_per_transition():
     data = _arrays(n=60)
     model = offline_model(history_length=3)
     vectorised = model.load_offline_dataset(data)
-    reference = load_offline_buffer(data, offline_model(history_length=3))
+    reference = offline_model(history_length=3).load_offline_dataset(data)
     reference.reset()
     reference.start_new_episodes()
     scaled = model.policy.scale_action(data["actions"])

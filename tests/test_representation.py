@@ -5,7 +5,8 @@ import math
 import numpy as np
 import torch as th
 
-from sb3_epr.epr.policies import RandomFeatureCritic, random_features, representation_loss
+from sb3_epr.epr.losses import energy_contrastive_loss
+from sb3_epr.epr.policies import RandomFeatureCritic, random_features
 
 
 def reference_loss(f, g_pos, g_neg, lam, alpha):
@@ -27,7 +28,7 @@ def test_representation_loss_matches_float64_reference():
     g_neg = np.concatenate([g_pos, rng.normal(size=(3, 4))])
     for lam, alpha in [(0.0, 1.0), (-0.5, 0.3), (0.7, 2.0)]:
         f_t = th.nn.functional.normalize(th.tensor(f), dim=1)
-        ours = representation_loss(f_t, th.tensor(g_pos), th.tensor(g_neg), lam, alpha)
+        ours = energy_contrastive_loss(f_t, th.tensor(g_pos), th.tensor(g_neg), lam, alpha)
         assert ours.dtype == th.float64
         assert abs(ours.item() - reference_loss(f, g_pos, g_neg, lam, alpha)) < 1e-10
 
@@ -104,7 +105,7 @@ def test_loss_drives_positive_score_above_negatives():
     for _ in range(400):
         xa, o = batch(128)
         g = g_net(o)
-        loss = representation_loss(th.nn.functional.normalize(f_net(xa), dim=1), g, g, 0.0, 1.0)
+        loss = energy_contrastive_loss(th.nn.functional.normalize(f_net(xa), dim=1), g, g, 0.0, 1.0)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -8,13 +8,15 @@ The elliptical confidence bonus of eq. 19, its settings, and the callback that k
 The algorithm owns Sigma (an :class:`EllipticalBonus`, saved with the model) and applies it with the sign of its
 mode: ``learn()`` is optimistic (UCB, ``r + beta b``), ``learn_offline()`` pessimistic (LCB in PEVI's form,
 ``Q^ = Q - beta b`` at every action read). :class:`ConfidenceBonusCallback` is the user's handle on beta's schedule
-and on when Sigma is refreshed; it talks to the algorithm only through the :class:`BonusHost` protocol.
+and on when Sigma is refreshed; it talks to the algorithm only through the :class:`BonusHost` protocol and the
+model's :class:`BonusState`.
 
 Nothing here imports ``sb3_epr.epr``.
 """
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol, cast
 
@@ -223,22 +225,76 @@ class EllipticalBonus(nn.Module):
 
 
 
-class BonusHost(Protocol):
+class BonusState:
     """
-    What :class:`ConfidenceBonusCallback` needs of the algorithm (EPR implements it), and all that it uses.
+    The bonus of one model while it trains: Sigma (an :class:`EllipticalBonus`, saved with the model), beta >= 0,
+    the mode that gives beta's sign, and whether a :class:`ConfidenceBonusCallback` drives the current run. The
+    algorithm holds one and reads it in its TD target; the callback installs Sigma and beta through it.
 
-    The mode (and so the sign of beta) is the algorithm's: ``"optimistic"`` inside ``learn()``, ``"pessimistic"``
-    inside ``learn_offline()``.
+    :param n_features: n, the size of phi (a Sigma of another size is refused)
+    :param elliptical_bonus: Sigma, if the model has one already (None: no bonus)
     """
+
+    def __init__(self, n_features: int, elliptical_bonus: EllipticalBonus | None = None):
+        self.n_features = int(n_features)
+        self.elliptical_bonus = elliptical_bonus
+        self.beta = 0.0
+        self.mode: BonusMode = "none"
+        self.attached = False
+
+    @property
+    def active_mode(self) -> BonusMode:
+        """The mode that training applies: ``"none"`` unless a Sigma with beta != 0 drives this run."""
+        if not self.attached or self.elliptical_bonus is None or self.beta == 0.0:
+            return "none"
+        return self.mode
+
+    def attach(self, bonus: EllipticalBonus | None, beta: float) -> None:
+        """Install Sigma (None: keep the model's, unused when beta = 0) and beta for this run."""
+        if bonus is not None and bonus.n_features != self.n_features:
+            raise ValueError(f"The bonus has {bonus.n_features} features, the model's phi {self.n_features}")
+        if bonus is not None:
+            self.elliptical_bonus = bonus
+        self.attached = True
+        self.set_beta(beta)
+
+    def detach(self) -> None:
+        """No callback drives the bonus (the start of every run, before the callbacks are set up)."""
+        self.attached = False
+        self.beta = 0.0
+
+    def set_beta(self, beta: float) -> None:
+        """beta >= 0 from now on (the mode gives its sign)."""
+        if not np.isfinite(beta) or beta < 0:
+            raise ValueError(f"beta must be a finite number >= 0, got {beta!r}")
+        self.beta = float(beta)
+
+    @contextmanager
+    def mode_scope(self, mode: BonusMode) -> Iterator[None]:
+        """
+        Run the body in a bonus mode: ``learn()`` runs in ``"optimistic"``, ``learn_offline()`` in
+        ``"pessimistic"``, and outside of them the mode is ``"none"``. Use it to call ``train()`` by hand with a
+        bonus (a benchmark, say).
+
+        :param mode: ``"none"``, ``"optimistic"`` or ``"pessimistic"``
+        """
+        if mode not in ("none", "optimistic", "pessimistic"):
+            raise ValueError(f"mode must be 'none', 'optimistic' or 'pessimistic', got {mode!r}")
+        previous, self.mode = self.mode, mode
+        try:
+            yield
+        finally:
+            self.mode = previous
+
+
+class BonusHost(Protocol):
+    """What :class:`ConfidenceBonusCallback` needs of the algorithm (EPR implements it), and all that it uses."""
+
+    @property
+    def bonus_state(self) -> BonusState: ...
 
     @property
     def bonus_settings(self) -> BonusSettings: ...
-
-    @property
-    def bonus_mode(self) -> BonusMode: ...
-
-    @property
-    def n_random_features(self) -> int: ...
 
     @property
     def num_updates(self) -> int: ...
@@ -250,18 +306,6 @@ class BonusHost(Protocol):
     def updates_begun(self) -> bool:
         """Whether gradient updates run from now on (after the warm-up online, at once offline)."""
         ...
-
-    @property
-    def elliptical_bonus(self) -> EllipticalBonus | None: ...
-
-    @property
-    def bonus_attached(self) -> bool:
-        """Whether a ConfidenceBonusCallback already attached the bonus in this run."""
-        ...
-
-    def attach_bonus(self, bonus: EllipticalBonus | None, beta: float) -> None: ...
-
-    def set_bonus_beta(self, beta: float) -> None: ...
 
     def bonus_features_of_buffer(self, max_samples: int) -> tuple[list[th.Tensor], float]: ...
 
@@ -341,30 +385,31 @@ class ConfidenceBonusCallback(BaseCallback):
     @property
     def bonus(self) -> EllipticalBonus | None:
         """The model's Sigma that this callback drives (None when it drives none: beta = 0, or stepped aside)."""
-        return self.host.elliptical_bonus if self.active else None
+        return self.host.bonus_state.elliptical_bonus if self.active else None
 
     def _init_callback(self) -> None:
         host = self.host
+        state = host.bonus_state
         self.active = False
-        if self.fallback and host.bonus_attached:
+        if self.fallback and state.attached:
             return  # another ConfidenceBonusCallback drives this run
         self.settings = dataclasses.replace(host.bonus_settings, **self.overrides)
         if self.settings.coef == 0.0:
-            host.attach_bonus(None, 0.0)  # nothing to add: no Sigma is built
+            state.attach(None, 0.0)  # nothing to add: no Sigma is built
             return
-        bonus = host.elliptical_bonus
+        bonus = state.elliptical_bonus
         compatible = (
             bonus is not None
-            and bonus.n_features == host.n_random_features
+            and bonus.n_features == state.n_features
             and bonus.ridge == self.settings.ridge
             and bonus.factor.dtype == self.solve_dtype
         )
         if not compatible:
-            bonus = EllipticalBonus(host.n_random_features, self.settings.ridge, self.solve_dtype, self._device())
+            bonus = EllipticalBonus(state.n_features, self.settings.ridge, self.solve_dtype, self._device())
         assert bonus is not None
         bonus.replay_decay = self.settings.decay if self.settings.sigma_mode == "decay" else None
         self.beta = self.settings.beta(host.progress_remaining)
-        host.attach_bonus(bonus, self.beta)
+        state.attach(bonus, self.beta)
         self.active = True
 
     def _device(self) -> th.device:
@@ -420,11 +465,6 @@ class ConfidenceBonusCallback(BaseCallback):
         if self.bonus is None:
             return True
         self.beta = self.settings.beta(self.host.progress_remaining)
-        self.host.set_bonus_beta(self.beta)
+        self.host.bonus_state.set_beta(self.beta)
         self._refresh_if_due()
         return True
-
-
-
-# The name of versions <= 0.3; the callback serves pessimism too
-OptimismBonusCallback = ConfidenceBonusCallback

@@ -11,7 +11,7 @@ equivalents it can trace, and the eager step is left exactly as it was:
   ``torch.autograd.grad`` and applies the same Adam update through the functional ``torch.optim.adam.adam``, on the
   optimizer's own state (so eager steps, ``save`` and ``load`` see the same moments and step counts). The learning
   rate is a 0-d tensor filled once per ``train()`` call, so a schedule never recompiles and never syncs.
-* Polyak averaging is one ``torch._foreach_lerp_`` (:func:`lerp_polyak`).
+* Polyak averaging is one ``torch._foreach_lerp_`` (:meth:`CompiledAdam.polyak`).
 
 Inductor's own random numbers differ from eager's; the step is compiled with ``fallback_random=True`` so that the
 actor's samples are eager's draws, in the same order, and a compiled run follows the eager one within float
@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 import torch as th
+from torch import nn
 from torch.optim.adam import adam as functional_adam
 
 # The torch.compile arguments of compile_update=True; a dict given by the user is merged over them
@@ -129,7 +130,8 @@ class _AdamGroup:
 
 class CompiledAdam:
     """
-    The Adam optimizers of a model in the form the compiled step uses: ``step(loss, *names)`` is
+    The Adam optimizers of a model in the form the compiled step uses (its
+    :class:`~sb3_epr.common.update_steps.UpdateSteps`): ``step(loss, *names)`` is
     ``zero_grad(); loss.backward(); step()`` of each named optimizer. It takes the gradients of ``loss`` for those
     optimizers' parameters only (``torch.autograd.grad``), then applies Adam's update (``torch.optim.adam.adam``)
     to the optimizers' own state, which is created here if missing (as Adam creates it lazily). Nothing inside
@@ -182,11 +184,17 @@ class CompiledAdam:
                 group.step(grads[start : start + len(group.params)])
                 start += len(group.params)
 
+    def polyak(self, params: Iterable[th.Tensor], target_params: Iterable[th.Tensor], tau: float) -> None:
+        """Polyak averaging in place, ``target <- target + tau (param - target)``, in one ``_foreach_lerp_``."""
+        with th.no_grad():
+            th._foreach_lerp_(list(target_params), list(params), tau)
 
-def lerp_polyak(params: Iterable[th.Tensor], target_params: Iterable[th.Tensor], tau: float) -> None:
-    """Polyak averaging in place, ``target <- target + tau (param - target)``, in one ``_foreach_lerp_``."""
-    with th.no_grad():
-        th._foreach_lerp_(list(target_params), list(params), tau)
+    @contextlib.contextmanager
+    def frozen(self, *modules: nn.Module) -> Iterator[None]:
+        """Nothing to do: :meth:`step` takes the gradients of the named optimizers' parameters only."""
+        yield
+
+
 
 
 @contextlib.contextmanager
@@ -206,21 +214,34 @@ class CompiledUpdate:
     """
     A gradient step compiled with ``torch.compile`` and run with the settings of :func:`_compiler_settings`.
 
-    If the compiler cannot be used (no C++ compiler, an unsupported Python, a backend error), the first call warns
-    and every call from then on runs the eager step: a model saved with ``compile_update`` still trains anywhere.
-    An error after the compiled step has run once is raised (it is not a missing compiler).
+    The step takes its update steps (:class:`~sb3_epr.common.update_steps.UpdateSteps`) as its first argument:
+    the compiled step gets ``compiled_steps`` (a :class:`CompiledAdam`), the eager fallback gets
+    ``eager_steps()``. If the compiler cannot be used (no C++ compiler, an unsupported Python, a backend error),
+    the first call warns and every call from then on runs the eager step: a model saved with ``compile_update``
+    still trains anywhere. An error after the compiled step has run once is raised (it is not a missing compiler).
 
     With CUDA graphs (``mode="reduce-overhead"`` or ``"max-autotune"``), each call starts a new CUDA-graph step
     and its outputs are copied by ``copy_outputs`` (a replay overwrites the previous replay's outputs).
 
-    :param step: the eager gradient step
+    :param step: the gradient step, ``step(update_steps, *args)``
     :param kwargs: the ``torch.compile`` arguments
+    :param compiled_steps: the update steps of the compiled step
+    :param eager_steps: makes the update steps of the eager step
     :param copy_outputs: copies the step's outputs (used with CUDA graphs)
     """
 
-    def __init__(self, step: Callable[..., Any], kwargs: dict[str, Any], copy_outputs: Callable[[Any], Any] | None = None):
+    def __init__(
+        self,
+        step: Callable[..., Any],
+        kwargs: dict[str, Any],
+        compiled_steps: CompiledAdam,
+        eager_steps: Callable[[], Any],
+        copy_outputs: Callable[[Any], Any] | None = None,
+    ):
         self.step = step
         self.kwargs = kwargs
+        self.compiled_steps = compiled_steps
+        self.eager_steps = eager_steps
         self.cuda_graphs = kwargs.get("mode") in ("reduce-overhead", "max-autotune")
         self.copy_outputs = copy_outputs
         self.compiled: Callable[..., Any] | None = None
@@ -243,12 +264,12 @@ class CompiledUpdate:
 
     def __call__(self, *args: Any) -> Any:
         if self.compiled is None:
-            return self.step(*args)
+            return self.step(self.eager_steps(), *args)
         try:
             with _compiler_settings():
                 if self.cuda_graphs:
                     th.compiler.cudagraph_mark_step_begin()
-                result = self.compiled(*args)
+                result = self.compiled(self.compiled_steps, *args)
                 if self.cuda_graphs and self.copy_outputs is not None:
                     result = self.copy_outputs(result)
         except Exception as error:
@@ -256,7 +277,7 @@ class CompiledUpdate:
                 raise
             # Compilation happens before the graph runs (on fake tensors, the RNG state restored): nothing moved
             self._fall_back(error)
-            return self.step(*args)
+            return self.step(self.eager_steps(), *args)
         self.n_compiled_calls += 1
         return result
 
@@ -265,4 +286,4 @@ class CompiledUpdate:
         import torch._dynamo
 
         with _compiler_settings():
-            return torch._dynamo.explain(self.step)(*args)
+            return torch._dynamo.explain(self.step)(self.compiled_steps, *args)

@@ -1,15 +1,16 @@
 """
-History encoders: a window of L steps to one feature vector.
+Sequence encoders: a window of L steps to one feature vector, the building blocks of history encoders.
 
 A window x_t of L steps is given as ``steps`` ``(B, L, D)``, step k holding the features of the observation
 o_{t-L+1+k} and the action a_{t-L+k} that led to it (zero where it is not known), and a ``mask`` ``(B, L)`` that
-is 1 for the steps inside the episode and 0 for the padding before the episode's first step. Three encoders:
+is 1 for the steps inside the episode and 0 for the padding before the episode's first step. Three sequence
+encoders:
 
-- ``"mlp"`` (:class:`FlattenHistoryEncoder`): the concatenated window (the padding zeroed) and its mask, for an MLP
+- ``"mlp"`` (:class:`FlattenSequenceEncoder`): the concatenated window (the padding zeroed) and its mask, for an MLP
   to read; this is what EPR's f and the paper's "MLP history" baseline read
-- ``"gru"`` (:class:`GRUHistoryEncoder`): a GRU over the L steps, its last hidden state; the hidden state is reset to
+- ``"gru"`` (:class:`GRUSequenceEncoder`): a GRU over the L steps, its last hidden state; the hidden state is reset to
   zero at every padded step, so the padding cannot change the output
-- ``"transformer"`` (:class:`TransformerHistoryEncoder`): a small causal Transformer (learned positional embedding,
+- ``"transformer"`` (:class:`TransformerSequenceEncoder`): a small causal Transformer (learned positional embedding,
   pre-norm blocks) read out at the last position; the padded steps are masked out of the attention keys
 
 They are used in two places:
@@ -21,7 +22,7 @@ They are used in two places:
           policy_kwargs=dict(features_extractor_class=HistoryWrapperExtractor,
                              features_extractor_kwargs=dict(history_length=4, encoder="gru")))
 
-- :class:`WindowEmbedding`, EPR's history encoder f(x_t, a_t) with a sequence encoder
+- :class:`WindowEmbedding`, EPR's history encoder f(x_t, a_t) built on a sequence encoder
   (``EPR(..., policy_kwargs=dict(history_encoder="gru"))``).
 """
 
@@ -34,10 +35,10 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
-HISTORY_ENCODERS: tuple[str, ...] = ("mlp", "gru", "transformer")
+SEQUENCE_ENCODER_NAMES: tuple[str, ...] = ("mlp", "gru", "transformer")
 
 
-class HistoryEncoder(nn.Module):
+class SequenceEncoder(nn.Module):
     """
     Base class: maps a window of L steps and its mask to ``(B, features_dim)``.
 
@@ -77,7 +78,7 @@ def _zero_padding(steps: th.Tensor, mask: th.Tensor) -> th.Tensor:
     return th.where(mask.unsqueeze(-1) > 0.5, steps, 0.0)
 
 
-class FlattenHistoryEncoder(HistoryEncoder):
+class FlattenSequenceEncoder(SequenceEncoder):
     """
     ``"mlp"``: the concatenated window x_t, padded steps zeroed, followed by the mask (for L > 1), as EPR's f reads it.
     It has no weights: the MLP that reads it comes after.
@@ -96,7 +97,7 @@ class FlattenHistoryEncoder(HistoryEncoder):
         return th.cat([flat, mask], dim=1) if self.history_length > 1 else flat
 
 
-class GRUHistoryEncoder(HistoryEncoder):
+class GRUSequenceEncoder(SequenceEncoder):
     """
     ``"gru"``: a GRU over the L steps of x_t; the feature is its hidden state after the last step o_t.
 
@@ -152,7 +153,7 @@ class _PreNormBlock(nn.Module):
         return x + self.ff(self.norm_ff(x))
 
 
-class TransformerHistoryEncoder(HistoryEncoder):
+class TransformerSequenceEncoder(SequenceEncoder):
     """
     ``"transformer"``: a small causal Transformer over the L steps of x_t (as the Trajectory Transformer), read out
     at the last position (o_t), after a final LayerNorm.
@@ -207,27 +208,27 @@ class TransformerHistoryEncoder(HistoryEncoder):
         return self.final_norm(x[:, -1])
 
 
-def make_history_encoder(name: str, step_dim: int, history_length: int, **kwargs: Any) -> HistoryEncoder:
+def make_sequence_encoder(name: str, step_dim: int, history_length: int, **kwargs: Any) -> SequenceEncoder:
     """
-    Build a history encoder by name.
+    Build a sequence encoder by name.
 
-    :param name: one of :data:`HISTORY_ENCODERS` (``"mlp"``, ``"gru"``, ``"transformer"``)
+    :param name: one of :data:`SEQUENCE_ENCODER_NAMES` (``"mlp"``, ``"gru"``, ``"transformer"``)
     :param step_dim: D, the size of one step
     :param history_length: L
     :param kwargs: the encoder's widths (``hidden_dim`` for the GRU; ``model_dim``, ``n_heads``, ``n_layers``,
         ``ff_dim`` for the Transformer)
     """
-    classes: dict[str, type[HistoryEncoder]] = {
-        "mlp": FlattenHistoryEncoder,
-        "gru": GRUHistoryEncoder,
-        "transformer": TransformerHistoryEncoder,
+    classes: dict[str, type[SequenceEncoder]] = {
+        "mlp": FlattenSequenceEncoder,
+        "gru": GRUSequenceEncoder,
+        "transformer": TransformerSequenceEncoder,
     }
     if name not in classes:
-        raise ValueError(f"Unknown history encoder {name!r}: expected one of {list(HISTORY_ENCODERS)}")
+        raise ValueError(f"Unknown sequence encoder {name!r}: expected one of {list(SEQUENCE_ENCODER_NAMES)}")
     try:
         return classes[name](step_dim, history_length, **kwargs)
     except TypeError as error:
-        raise ValueError(f"Bad arguments {kwargs} for the {name!r} history encoder: {error}") from error
+        raise ValueError(f"Bad arguments {kwargs} for the {name!r} sequence encoder: {error}") from error
 
 
 # ---------------------------------------------------------------------------------------------- rl-zoo3 HistoryWrapper
@@ -289,7 +290,7 @@ class HistoryWrapperExtractor(BaseFeaturesExtractor):
     """
     SB3 features extractor for rl-zoo3's ``HistoryWrapper(horizon=L)`` observations: it undoes the wrapper's layout
     ``[o_{t-L+1}, ..., o_t, a_{t-L}, ..., a_{t-1}]`` into L steps ``(o_{t-L+1+k}, a_{t-L+k})`` (each observation with
-    the action that led to it) and applies a history encoder.
+    the action that led to it) and applies a sequence encoder.
 
     HistoryWrapper zero-pads at reset (observations and actions); the window's mask is derived from that: the
     steps before the first step that holds a non-zero value are padding, and the last step (o_t) is always inside the
@@ -310,7 +311,7 @@ class HistoryWrapperExtractor(BaseFeaturesExtractor):
     :param encoder: ``"mlp"``, ``"gru"`` or ``"transformer"``
     :param action_dim: the env's action size (default: inferred from the space's bounds)
     :param mask_padding: derive the mask of the zero padding (else every step counts as inside the episode)
-    :param encoder_kwargs: widths of the encoder (see :func:`make_history_encoder`)
+    :param encoder_kwargs: widths of the encoder (see :func:`make_sequence_encoder`)
     """
 
     def __init__(
@@ -323,13 +324,13 @@ class HistoryWrapperExtractor(BaseFeaturesExtractor):
         encoder_kwargs: dict[str, Any] | None = None,
     ) -> None:
         obs_dim, act_dim = history_wrapper_layout(observation_space, history_length, action_dim)
-        history_encoder = make_history_encoder(encoder, obs_dim + act_dim, int(history_length), **(encoder_kwargs or {}))
-        super().__init__(observation_space, history_encoder.features_dim)
+        sequence_encoder = make_sequence_encoder(encoder, obs_dim + act_dim, int(history_length), **(encoder_kwargs or {}))
+        super().__init__(observation_space, sequence_encoder.features_dim)
         self.history_length = int(history_length)
         self.obs_dim = obs_dim
         self.action_dim = act_dim
         self.mask_padding = mask_padding
-        self.encoder = history_encoder
+        self.encoder = sequence_encoder
 
     def window(self, observations: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """
@@ -399,7 +400,7 @@ class WindowEmbedding(nn.Module):
     :param action_dim: A
     """
 
-    def __init__(self, encoder: HistoryEncoder, head: nn.Module, history_length: int, step_dim: int, action_dim: int):
+    def __init__(self, encoder: SequenceEncoder, head: nn.Module, history_length: int, step_dim: int, action_dim: int):
         super().__init__()
         if encoder.step_dim != step_dim + action_dim or encoder.history_length != history_length:
             raise ValueError(

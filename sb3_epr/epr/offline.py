@@ -1,5 +1,6 @@
 """
-Offline EPR with a lower confidence bound (LCB, paper §3.1): datasets into a HistoryReplayBuffer, and the loop.
+Offline EPR with a lower confidence bound (LCB, paper §3.1): datasets into a HistoryReplayBuffer, the rule for
+when ``learn_offline`` may replace the model's buffer, and the out-of-distribution penalty step.
 
 Accepted datasets (:func:`load_offline_buffer`):
 
@@ -18,22 +19,26 @@ Accepted datasets (:func:`load_offline_buffer`):
 
 The transitions go into the buffer in time order with one vectorised call
 (:meth:`~sb3_epr.common.buffers.HistoryReplayBuffer.add_transitions`), with the episode boundaries of the data,
-so the history windows (and their masks) are built exactly as online.
+so the history windows (and their masks) are built exactly as online. What a buffer must fit is a
+:class:`BufferSpec`, which the algorithm gives (this module never imports it).
 """
 
 import logging
 import pathlib
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.save_util import load_from_pkl
 
-from sb3_epr.common.buffers import HistoryReplayBuffer
-
-if TYPE_CHECKING:  # pragma: no cover
-    from sb3_epr.epr.epr import EPR
+from sb3_epr.common.bonus import EllipticalBonus
+from sb3_epr.common.buffers import HistoryReplayBuffer, HistoryReplayBufferSamples
+from sb3_epr.epr.losses import soft_q_loss
+from sb3_epr.epr.policies import EPRPolicy
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
@@ -314,21 +319,48 @@ def read_dataset(dataset: Any) -> dict[str, Any]:
     )
 
 
-def load_offline_buffer(dataset: Any, model: "EPR") -> HistoryReplayBuffer:
+@dataclass(frozen=True)
+class BufferSpec:
+    """
+    What a replay buffer must fit, and how the model builds one.
+
+    :param observation_space: the model's observation space
+    :param action_space: the model's action space
+    :param history_length: L, the window length the buffer builds
+    :param device: where the buffer's samples go
+    :param buffer_class: the model's history buffer class
+    :param buffer_kwargs: the model's ``replay_buffer_kwargs``
+    :param scale_action: the policy's scaling of env actions to [-1, 1]
+    :param n_envs: the number of envs of the model's env (None: no env)
+    :param verbose: the model's verbosity
+    """
+
+    observation_space: spaces.Space
+    action_space: spaces.Space
+    history_length: int
+    device: th.device
+    buffer_class: type[HistoryReplayBuffer]
+    buffer_kwargs: dict[str, Any] = field(default_factory=dict)
+    scale_action: Callable[[np.ndarray], np.ndarray] = lambda action: action
+    n_envs: int | None = None
+    verbose: int = 0
+
+
+def load_offline_buffer(dataset: Any, spec: BufferSpec) -> HistoryReplayBuffer:
     """
     Read, check and store a dataset in a fresh history buffer of the model's kind (nothing is trained here).
 
     :param dataset: see the module docstring
-    :param model: the EPR model (its spaces, history length, device and buffer class)
+    :param spec: what the buffer must fit (the model's spaces, history length, device and buffer class)
     :return: the filled buffer
     """
     arrays = read_dataset(dataset)
     dataset_obs_space, dataset_action_space = arrays["spaces"]
-    _check_space_match(dataset_obs_space, model.observation_space, "observation")
-    _check_space_match(dataset_action_space, model.action_space, "action")
-    _check_obs_space(arrays["observations"], model.observation_space, "The dataset does not fit the model")
-    _check_obs_space(arrays["next_observations"], model.observation_space, "The dataset does not fit the model")
-    action_space = model.action_space
+    _check_space_match(dataset_obs_space, spec.observation_space, "observation")
+    _check_space_match(dataset_action_space, spec.action_space, "action")
+    _check_obs_space(arrays["observations"], spec.observation_space, "The dataset does not fit the model")
+    _check_obs_space(arrays["next_observations"], spec.observation_space, "The dataset does not fit the model")
+    action_space = spec.action_space
     assert isinstance(action_space, spaces.Box)
     actions = arrays["actions"]
     if actions.reshape(len(actions), -1).shape[1] != int(np.prod(action_space.shape)):
@@ -348,20 +380,18 @@ def load_offline_buffer(dataset: Any, model: "EPR") -> HistoryReplayBuffer:
             raise ValueError(
                 f"The dataset's actions leave the model's action space {action_space} (first at transition {first})"
             )
-        scaled = model.policy.scale_action(actions.reshape(len(actions), *action_space.shape))
+        scaled = spec.scale_action(actions.reshape(len(actions), *action_space.shape))
 
     n_steps = len(actions)
-    buffer_class = model.replay_buffer_class if isinstance(model.replay_buffer_class, type) else HistoryReplayBuffer
-    kwargs = {k: v for k, v in (model.replay_buffer_kwargs or {}).items() if k not in ("history_length",)}
-    kwargs.pop("optimize_memory_usage", None)
-    buffer: HistoryReplayBuffer = buffer_class(  # type: ignore[call-arg,assignment]
+    kwargs = {k: v for k, v in spec.buffer_kwargs.items() if k not in ("history_length", "optimize_memory_usage")}
+    buffer: HistoryReplayBuffer = spec.buffer_class(  # type: ignore[misc]
         max(n_steps, 2),
-        model.observation_space,
+        spec.observation_space,
         action_space,
-        device=model.device,
+        device=spec.device,
         n_envs=1,
         optimize_memory_usage=False,
-        history_length=model.history_length,
+        history_length=spec.history_length,
         **kwargs,
     )
     buffer.start_new_episodes()
@@ -373,19 +403,19 @@ def load_offline_buffer(dataset: Any, model: "EPR") -> HistoryReplayBuffer:
         arrays["terminations"],
         arrays["truncations"],
     )
-    if arrays["n_dropped"] and model.verbose >= 1:
+    if arrays["n_dropped"] and spec.verbose >= 1:
         print(f"Offline dataset: dropped {arrays['n_dropped']} transitions without a successor row (D4RL layout)")
     return buffer
 
 
-def check_buffer_fits(buffer: Any, model: "EPR", online: bool = False) -> None:
+def check_buffer_fits(buffer: Any, spec: BufferSpec, online: bool = False) -> None:
     """
     Raise a clear error if a replay buffer does not fit the model: another class than a history buffer, another
     history length L, other observation or action spaces, and (``online``: to collect into it) another number of
     envs. Used by ``learn_offline`` (an empty buffer is refused there) and ``load_replay_buffer``.
 
     :param buffer: the buffer
-    :param model: the EPR model
+    :param spec: what the buffer must fit
     :param online: the buffer will also receive the model's env steps (``load_replay_buffer``)
     """
     where = "load_replay_buffer()" if online else "learn_offline()"
@@ -399,17 +429,109 @@ def check_buffer_fits(buffer: Any, model: "EPR", online: bool = False) -> None:
             f"The replay buffer passed to {where} is a {type(buffer).__name__}; EPR needs a HistoryReplayBuffer "
             f"(saved by an EPR model).{hint}"
         )
-    if buffer.history_length != model.history_length:
+    if buffer.history_length != spec.history_length:
         raise ValueError(
             f"The replay buffer builds windows of {buffer.history_length} steps, the model's history_length is "
-            f"{model.history_length}"
+            f"{spec.history_length}"
         )
-    _check_space_match(buffer.observation_space, model.observation_space, "observation")
-    _check_space_match(buffer.action_space, model.action_space, "action")
-    if online and model.env is not None and buffer.n_envs != model.n_envs:
+    _check_space_match(buffer.observation_space, spec.observation_space, "observation")
+    _check_space_match(buffer.action_space, spec.action_space, "action")
+    if online and spec.n_envs is not None and buffer.n_envs != spec.n_envs:
         raise ValueError(
-            f"The replay buffer was filled by {buffer.n_envs} envs, the model's env has {model.n_envs}: it cannot "
+            f"The replay buffer was filled by {buffer.n_envs} envs, the model's env has {spec.n_envs}: it cannot "
             "store the model's steps (use it offline with learn_offline(), or an env with as many envs)"
         )
     if not online and buffer.stored_size() == 0:
         raise ValueError("The replay buffer passed to learn_offline() is empty (0 transitions)")
+
+
+class OfflineSource:
+    """
+    The dataset that ``learn_offline`` loaded into the model's buffer (its path, or the object itself), so that a
+    call with the same dataset continues on that buffer instead of reading it again.
+    """
+
+    def __init__(self) -> None:
+        self.dataset: Any = None
+        self.by_path = False
+
+    def forget(self) -> None:
+        """The buffer no longer holds only that dataset (``learn()`` collected into it, say)."""
+        self.dataset, self.by_path = None, False
+
+    def remember(self, dataset: Any) -> None:
+        self.by_path = isinstance(dataset, str | pathlib.Path)
+        self.dataset = dataset
+
+    def holds(self, dataset: Any) -> bool:
+        """Whether ``dataset`` is the one remembered (the same path, or the same object)."""
+        if self.dataset is None:
+            return False
+        if not self.by_path:
+            return dataset is self.dataset
+        if not isinstance(dataset, str | pathlib.Path):
+            return False
+        return pathlib.Path(dataset).resolve() == pathlib.Path(self.dataset).resolve()
+
+
+def offline_buffer(
+    dataset: Any, current: HistoryReplayBuffer | None, source: OfflineSource, spec: BufferSpec, replace_buffer: bool
+) -> HistoryReplayBuffer:
+    """
+    The buffer ``learn_offline`` trains on: the given buffer, the current one (same dataset as last time), or a
+    new one read from the dataset. A current buffer that holds other transitions is only replaced with
+    ``replace_buffer=True``.
+
+    :param dataset: what ``learn_offline`` was given
+    :param current: the model's replay buffer (None: none yet)
+    :param source: what the current buffer was read from (updated here)
+    :param spec: what the buffer must fit
+    :param replace_buffer: allow replacing a current buffer that holds transitions
+    """
+    buffer: HistoryReplayBuffer | None = None
+    if isinstance(dataset, HistoryReplayBuffer):
+        check_buffer_fits(dataset, spec)
+        buffer = dataset
+    elif current is not None and source.holds(dataset):
+        return current
+    if current is not None and current is not buffer and current.stored_size() > 0 and not replace_buffer:
+        raise ValueError(
+            f"learn_offline() would replace the replay buffer, which holds {current.stored_size()} transitions "
+            "(collected by learn(), loaded, or another dataset). Save it with save_replay_buffer() and pass "
+            "replace_buffer=True, or pass model.replay_buffer to continue training on it."
+        )
+    if buffer is None:
+        buffer = load_offline_buffer(dataset, spec)
+        source.remember(dataset)
+    return buffer
+
+
+def ood_penalty_step(
+    policy: EPRPolicy, data: HistoryReplayBufferSamples, bonus: EllipticalBonus, beta: float, critic_trains_encoder: bool
+) -> th.Tensor:
+    """
+    The LCB where the critic is queried off the data (``learn_offline(..., ood_penalty=True)``): Q(x_t, a) is
+    regressed toward ``min_j Q'_j(x_t, a) - beta b(x_t, a)`` for a ~ pi(x_t) and a ~ U(-1, 1), as PBRL's
+    out-of-distribution target, updating the critic heads only.
+
+    :param policy: the model's policy
+    :param data: a batch of windows
+    :param bonus: Sigma and its bonus b
+    :param beta: beta >= 0
+    :param critic_trains_encoder: the critic reads phi from the online f (else from the target f)
+    :return: the loss (detached)
+    """
+    with th.no_grad():
+        history = policy.history_features(data.observations, data.history_actions, data.history_mask)
+        actions_pi, _ = policy.actor.action_log_prob(policy.actor_input(history))
+        uniform = th.rand_like(actions_pi) * 2 - 1
+        histories, actions = th.cat([history, history]), th.cat([actions_pi, uniform])
+        phi_target = policy.phi(histories, actions, target=True)
+        next_q = policy.critic_target(phi_target).min(dim=1, keepdim=True).values
+        target_q = next_q - beta * bonus(phi_target).reshape(-1, 1)
+        phi = policy.phi(histories, actions) if critic_trains_encoder else phi_target
+    loss = soft_q_loss(policy.critic(phi), target_q)
+    policy.critic_optimizer.zero_grad()
+    loss.backward()
+    policy.critic_optimizer.step()
+    return loss.detach()

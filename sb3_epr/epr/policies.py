@@ -1,11 +1,11 @@
 """
 EPR's policy: the encoders f and g, the random features phi, the random-feature critic and the SAC actor.
 
-Every term of the paper (DESIGN.md section 1) that is a function of the networks lives here:
+The networks of the paper's terms live here (the losses on them in :mod:`sb3_epr.epr.losses`):
 
 - f(x_t, a_t) and its normalisation f~ = f / ||f||          -> :meth:`EPRPolicy.embed_history`
 - g(o_{t+1})                                                -> :meth:`EPRPolicy.embed_observation`
-- eq. 18, the energy-based contrastive loss                 -> :func:`representation_loss`
+- eq. 18, the energy-based contrastive loss                 -> :func:`sb3_epr.epr.losses.energy_contrastive_loss`
 - omega_i ~ N(0, I_d), i = 1..n                             -> ``EPRPolicy.random_directions``
 - eq. 9, phi(x, a)                                          -> :func:`random_features`
 - Q(x, a) = w1^T phi + w2^T sigma(W3^T phi), twin heads     -> :class:`RandomFeatureCritic`
@@ -34,66 +34,10 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_epr.common.history import HistoryState, HistoryWindow
-from sb3_epr.common.history_encoders import HISTORY_ENCODERS, WindowEmbedding, make_history_encoder
+from sb3_epr.common.history_encoders import SEQUENCE_ENCODER_NAMES, WindowEmbedding, make_sequence_encoder
 from sb3_epr.common.torch_layers import check_image_size
 
 DEFAULT_NET_ARCH: dict[str, list[int]] = {"pi": [256, 256], "f": [256, 256], "g": [256, 256], "qf": [128]}
-
-
-def representation_loss(
-    f_normalized: th.Tensor,
-    g_positive: th.Tensor,
-    g_negatives: th.Tensor,
-    energy_lambda: float,
-    normalization_coef: float,
-) -> th.Tensor:
-    r"""
-    The energy-based contrastive loss of eq. 18, averaged over the batch:
-
-    .. math::
-        \ell = \widehat{\mathbb{E}}\Big[-\big(\tilde f(x_t,a_t)^\top g(o_{t+1}) + \lambda\big)
-               + \alpha \Big(\log \tfrac{1}{m}\sum_{i=1}^m \exp\big(\tilde f(x_t,a_t)^\top g(o_i) + \lambda\big)\Big)^2\Big]
-
-    We use the **mean** over the m negatives (eq. 16) rather than eq. 18's plain sum, so that the normalisation
-    target log E_o[exp(energy)] = 0 of eq. 7 does not move with m. The positive term is the energy
-    f~^T g + lambda (eq. 18 prints ``+ lambda`` after the minus sign; as a constant it does not change the
-    gradients). All B x m scores come from one matmul.
-
-    :param f_normalized: f~(x_t, a_t), shape ``(B, d)``, unit norm; or ``(B, K, d)`` with an f per critic head,
-        whose K losses are summed (each f gets the gradient of its own eq. 18)
-    :param g_positive: g(o_{t+1}) of each row, shape ``(B, d)``
-    :param g_negatives: g(o_i) of the m negatives o_i ~ p(o), shape ``(m, d)`` (the batch's next observations,
-        optionally with extra observations from the buffer)
-    :param energy_lambda: lambda of eq. 6
-    :param normalization_coef: alpha, the weight of the normalisation term
-    :return: the scalar loss
-    """
-    positive_energy, log_partition, _ = energy_terms(f_normalized, g_positive, g_negatives, energy_lambda)
-    loss = -positive_energy + normalization_coef * log_partition.pow(2)
-    return loss.mean() if loss.dim() == 1 else loss.mean(dim=0).sum()
-
-
-def energy_terms(
-    f_normalized: th.Tensor, g_positive: th.Tensor, g_negatives: th.Tensor, energy_lambda: float
-) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-    r"""
-    The parts of eq. 18 for each row: the positive energy :math:`\tilde f^\top g(o_{t+1}) + \lambda`, the log
-    partition :math:`\log \tfrac1m \sum_i \exp(\tilde f^\top g(o_i) + \lambda)` and the ``(B, m)`` energies
-    against every negative.
-
-    :param f_normalized: f~(x_t, a_t), ``(B, d)`` (or ``(B, K, d)``: an f per critic head)
-    :param g_positive: g(o_{t+1}), ``(B, d)``
-    :param g_negatives: g(o_i) of the m negatives, ``(m, d)``
-    :param energy_lambda: lambda
-    :return: positive energies ``(B,)``, log partitions ``(B,)``, energies ``(B, m)`` (``(B, K)``, ``(B, K)`` and
-        ``(B, K, m)`` with an f per head)
-    """
-    if f_normalized.dim() == 3:
-        g_positive = g_positive.unsqueeze(1)
-    positive_energy = (f_normalized * g_positive).sum(dim=-1) + energy_lambda
-    energies = f_normalized @ g_negatives.T + energy_lambda  # (B, m)
-    log_partition = th.logsumexp(energies, dim=-1) - math.log(g_negatives.shape[0])
-    return positive_energy, log_partition, energies
 
 
 def random_features(f_normalized: th.Tensor, random_directions: th.Tensor, energy_lambda: float) -> th.Tensor:
@@ -326,8 +270,8 @@ class EPRPolicy(BasePolicy):
         ):
             if int(value) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value}")
-        if history_encoder not in HISTORY_ENCODERS:
-            raise ValueError(f"history_encoder must be one of {list(HISTORY_ENCODERS)}, got {history_encoder!r}")
+        if history_encoder not in SEQUENCE_ENCODER_NAMES:
+            raise ValueError(f"history_encoder must be one of {list(SEQUENCE_ENCODER_NAMES)}, got {history_encoder!r}")
         if history_encoder == "mlp" and history_encoder_kwargs:
             raise ValueError(
                 f"history_encoder_kwargs {history_encoder_kwargs} are for a sequence encoder (history_encoder='gru' or "
@@ -368,7 +312,7 @@ class EPRPolicy(BasePolicy):
         self.use_expln = use_expln
         self.clip_mean = clip_mean
         self.n_critics = n_critics
-        self.history_encoder_kind = history_encoder
+        self.history_encoder_arch = history_encoder
         self.history_encoder_kwargs = dict(history_encoder_kwargs or {})
         if not isinstance(layer_norm, bool):
             raise TypeError(f"layer_norm must be True or False, got {layer_norm!r}")
@@ -394,10 +338,10 @@ class EPRPolicy(BasePolicy):
             return nn.Sequential(*create_mlp(in_dim, out_dim, list(widths), self.activation_fn, post_linear_modules=norms))
 
         def make_f() -> nn.Module:
-            if self.history_encoder_kind == "mlp":
+            if self.history_encoder_arch == "mlp":
                 return mlp(self.history_dim + action_dim, self.net_arch["f"], self.embedding_dim)
-            encoder = make_history_encoder(
-                self.history_encoder_kind, step_dim + action_dim, length, **self.history_encoder_kwargs
+            encoder = make_sequence_encoder(
+                self.history_encoder_arch, step_dim + action_dim, length, **self.history_encoder_kwargs
             )
             head = mlp(encoder.features_dim + action_dim, self.net_arch["f"], self.embedding_dim)
             return WindowEmbedding(encoder, head, length, step_dim, action_dim)
@@ -468,7 +412,7 @@ class EPRPolicy(BasePolicy):
                 features_extractor_class=self.features_extractor_class,
                 features_extractor_kwargs=self.features_extractor_kwargs,
                 n_critics=self.n_critics,
-                history_encoder=self.history_encoder_kind,
+                history_encoder=self.history_encoder_arch,
                 history_encoder_kwargs=self.history_encoder_kwargs,
                 layer_norm=self.layer_norm,
                 encoder_per_head=self.encoder_per_head,
@@ -520,19 +464,19 @@ class EPRPolicy(BasePolicy):
         """g(o): ``(N, *obs_shape)`` -> ``(N, d)``."""
         return self.observation_encoder(self.step_features(observations))
 
-    def phi(self, f_normalized: th.Tensor) -> th.Tensor:
-        """phi (eq. 9) with this policy's omega and lambda."""
+    def random_features(self, f_normalized: th.Tensor) -> th.Tensor:
+        """The random features of eq. 9 of an embedding f~, with this policy's omega and lambda."""
         return random_features(f_normalized, self.random_directions, self.energy_lambda)
 
-    def phi_of(self, history: th.Tensor, actions: th.Tensor, target: bool = False) -> th.Tensor:
+    def phi(self, history: th.Tensor, actions: th.Tensor, target: bool = False) -> th.Tensor:
         """
-        phi(x, a) = phi(f~(x, a)) (eq. 9 on f~), the critic's and the bonus's input.
+        phi(x, a): eq. 9 on f~(x, a), the critic's and the bonus's input.
 
         :param history: the window's features from :meth:`history_features`
         :param actions: a, scaled to [-1, 1]
         :param target: from the slow target copy of f
         """
-        return self.phi(self.embed_history(history, actions, target=target))
+        return self.random_features(self.embed_history(history, actions, target=target))
 
     def q_values(
         self, history: th.Tensor, actions: th.Tensor, target_encoder: bool = False, target_critic: bool = False
@@ -546,7 +490,7 @@ class EPRPolicy(BasePolicy):
         :param target_critic: the target critic heads
         """
         critic = self.critic_target if target_critic else self.critic
-        return critic(self.phi_of(history, actions, target=target_encoder))
+        return critic(self.phi(history, actions, target=target_encoder))
 
     def actor_input(self, history: th.Tensor) -> th.Tensor:
         """The actor reads the window; a learned per-step encoder (CNN) is trained by f, g and the critic only."""
