@@ -570,7 +570,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="EPR runs: Q bias and batch diagnostics at every evaluation (benchmarks.diagnose plots them)")
     parser.add_argument("--verbose", action="store_true", help="show the runs' output")
     parser.add_argument("--stored-only", action="store_true",
-                        help="run nothing: summarise the stored runs (a grid that spans sessions, so far)")
+                        help="run nothing: summarise the stored runs (a grid run in several parts, so far)")
     config = parser.parse_known_args(argv)[0].config
     if config is not None:
         parser.set_defaults(**CONFIGURATIONS[config])

@@ -39,7 +39,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, VecVideoRecorder, unwrap_vec_normalize
 
-from sb3_epr import EPR, __version__, zoo
+from sb3_epr import EPR, __version__, zoo_scripts
 
 PAPER_TITLE = "Energy-based Predictive Representations for Partially Observed Reinforcement Learning"
 PAPER_URL = "https://proceedings.mlr.press/v216/zhang23b.html"
@@ -47,7 +47,7 @@ PAPER_CITATION = "Zhang, Ren, Xiao, Xiao, Gonzalez, Schuurmans and Dai, UAI 2023
 # the repository files that rl-zoo3's load_from_hub reads (vec_normalize.pkl only when there is one)
 REPOSITORY_FILES = ("config.yml", "args.yml", "env_kwargs.yml", "train_eval_metrics.zip")
 # rl-zoo3 names EPR's zoo entry "epr": the Hub's model names are <algo>-<env>
-ALGORITHM_NAMES = {zoo.ALGO_NAME: "EPR"}
+ALGORITHM_NAMES = {zoo_scripts.ALGO_NAME: "EPR"}
 # rl-zoo3's off-policy algorithms, loaded with a 1-transition replay buffer
 OFF_POLICY_ALGOS = ("qrdqn", "dqn", "ddpg", "sac", "her", "td3", "tqc", "crossq")
 
@@ -414,7 +414,7 @@ def _push_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser("sb3_epr.zoo push_to_hub", description="Build an agent's Hub repository, upload it.")
     parser.add_argument("--env", help="Environment ID", type=str, required=True)
     parser.add_argument("-f", "--folder", help="Log folder", type=str, required=True)
-    parser.add_argument("--algo", help="RL Algorithm", type=str, default=zoo.ALGO_NAME)
+    parser.add_argument("--algo", help="RL Algorithm", type=str, default=zoo_scripts.ALGO_NAME)
     parser.add_argument("-n", "--n-timesteps", help="Number of timesteps for the video recording", default=1000, type=int)
     parser.add_argument("--num-threads", help="Number of threads for PyTorch (-1 to use default)", default=-1, type=int)
     parser.add_argument("--n-envs", help="Number of environments", default=1, type=int)
@@ -602,7 +602,7 @@ def load_from_hub(argv: Sequence[str]) -> pathlib.Path:
     parser.add_argument("-f", "--folder", help="Log folder", type=str, required=True)
     parser.add_argument("-orga", "--organization", help="Huggingface hub organization", default="sb3")
     parser.add_argument("-name", "--repo-name", help="Huggingface hub repository name, by default 'algo-env_id'", type=str)
-    parser.add_argument("--algo", help="RL Algorithm", type=str, default=zoo.ALGO_NAME)
+    parser.add_argument("--algo", help="RL Algorithm", type=str, default=zoo_scripts.ALGO_NAME)
     parser.add_argument("--exp-id", help="Experiment ID (default: 0: latest, -1: no exp folder)", default=0, type=int)
     parser.add_argument("--verbose", help="Verbose mode (0: no output, 1: INFO)", default=1, type=int)
     parser.add_argument("--force", action="store_true", default=False, help="Allow overwriting the run folder")

@@ -20,7 +20,7 @@ import pathlib
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-from sb3_epr import zoo
+from sb3_epr import zoo_scripts
 
 
 def _pyplot(headless: bool) -> Any:
@@ -80,12 +80,12 @@ def plot_train(argv: Sequence[str]) -> list[pathlib.Path]:
 
     path, rest = _split_save_figure(argv)
     parser = argparse.ArgumentParser("sb3_epr.zoo plot_train", add_help=False)
-    parser.add_argument("-a", "--algo", nargs="+", default=[zoo.ALGO_NAME])
+    parser.add_argument("-a", "--algo", nargs="+", default=[zoo_scripts.ALGO_NAME])
     known, rest = parser.parse_known_args(rest)
     plt = _pyplot(headless=path is not None)
     labelled: set[int] = set()
     for algo in known.algo:
-        with _no_show(plt), zoo.script_argv("sb3_epr.zoo plot_train", ["--algo", algo, *rest]):
+        with _no_show(plt), zoo_scripts.script_argv("sb3_epr.zoo plot_train", ["--algo", algo, *rest]):
             zoo_plot_train()
         for line in plt.gca().get_lines():  # the curves of this algorithm: the ones not labelled yet
             if id(line) not in labelled and not line.get_label().startswith("_"):
@@ -117,10 +117,10 @@ def all_plots(argv: Sequence[str]) -> list[pathlib.Path]:
     parser.add_argument("-e", "--env", nargs="+", default=None)
     known, _ = parser.parse_known_args(rest)
     if known.algos is None:
-        rest = ["--algos", zoo.ALGO_NAME, *rest]
+        rest = ["--algos", zoo_scripts.ALGO_NAME, *rest]
     plt = _pyplot(headless=path is not None)
     before = set(plt.get_fignums())
-    with _no_show(plt), zoo.script_argv("sb3_epr.zoo all_plots", rest):
+    with _no_show(plt), zoo_scripts.script_argv("sb3_epr.zoo all_plots", rest):
         zoo_all_plots()
     figures = [plt.figure(number) for number in plt.get_fignums() if number not in before]
     names = [str(figure.get_label()).removeprefix("Results ") for figure in figures]

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_epr import zoo
+from sb3_epr import zoo_scripts
 
 # rl-zoo3's CheckpointCallback names: rl_model_<steps>_steps.zip
 CHECKPOINT = re.compile(r"^rl_model_(\d+)_steps\.zip$")
@@ -111,7 +111,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--env", help="environment ID", type=str, default="CartPole-v1")
     parser.add_argument("-f", "--folder", help="Log folder", type=str, default="rl-trained-agents")
     parser.add_argument("-o", "--output-folder", help="Output folder (default: <run>/videos)", type=str)
-    parser.add_argument("--algo", help="RL Algorithm", default=zoo.ALGO_NAME, type=str)
+    parser.add_argument("--algo", help="RL Algorithm", default=zoo_scripts.ALGO_NAME, type=str)
     parser.add_argument("-n", "--n-timesteps", help="number of timesteps of each video", default=1000, type=int)
     parser.add_argument("--n-envs", help="number of environments", default=1, type=int)
     parser.add_argument("--deterministic", action="store_true", default=False, help="Use deterministic actions")
@@ -159,7 +159,7 @@ def record_training(argv: Sequence[str]) -> pathlib.Path:
     if not runs:
         raise FileNotFoundError(f"No model in {log_path}: expected {env_name}.zip, best_model.zip or rl_model_*_steps.zip")
     for extra in runs:
-        zoo.run_zoo_module("rl_zoo3.record_video", "record_video", [*common, *extra])
+        zoo_scripts.run_zoo_module("rl_zoo3.record_video", "record_video", [*common, *extra])
 
     def order(path: pathlib.Path) -> tuple[int, int]:
         kind = path.name.split("-")[0]

@@ -35,13 +35,11 @@ Every other algorithm of rl-zoo3 works through the launcher as it does through `
 """
 
 import argparse
-import contextlib
 import os
 import pathlib
-import runpy
 import sys
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 try:
@@ -60,8 +58,8 @@ except ModuleNotFoundError as error:  # pragma: no cover (the tests install the 
 
 from sb3_epr import EPR
 from sb3_epr.hyperparams import convert_epr_params, sample_epr_params
+from sb3_epr.zoo_scripts import ALGO_NAME, run_zoo_module, script_argv
 
-ALGO_NAME = "epr"
 # command -> what it does (the first line of ``--help``)
 COMMANDS: dict[str, str] = {
     "train": "train an agent (rl_zoo3.train)",
@@ -200,35 +198,6 @@ def choose_headless_rendering() -> None:
     """On Linux, set ``MUJOCO_GL=egl`` (offscreen, a GPU or Mesa) when it is unset, before an env renders."""
     if sys.platform.startswith("linux"):
         os.environ.setdefault("MUJOCO_GL", "egl")
-
-
-@contextlib.contextmanager
-def script_argv(program: str, arguments: Sequence[str]) -> Iterator[None]:
-    """
-    Let a script's ``argparse`` read ``arguments``: ``sys.argv`` is ``[program, *arguments]`` inside, restored after.
-
-    :param program: the program name shown in the script's messages
-    :param arguments: the script's arguments
-    """
-    saved = sys.argv
-    sys.argv = [program, *arguments]
-    try:
-        yield
-    finally:
-        sys.argv = saved
-
-
-def run_zoo_module(module: str, command: str, arguments: Sequence[str]) -> None:
-    """
-    Run an rl-zoo3 script whose code sits under ``if __name__ == "__main__"`` (``rl_zoo3.record_video``), as
-    ``python -m module arguments`` would, in this process (where EPR is registered).
-
-    :param module: the script's module
-    :param command: the launcher's command (its name in ``--help`` messages)
-    :param arguments: the script's arguments
-    """
-    with script_argv(f"sb3_epr.zoo {command}", arguments):
-        runpy.run_module(module, run_name="__main__", alter_sys=False)
 
 
 def _script(command: str) -> Callable[[list[str]], Any]:

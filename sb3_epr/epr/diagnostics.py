@@ -10,7 +10,9 @@ numpy's global ones) are restored afterwards, so a run with diagnostics trains e
   and eq. 18 apart).
 - :func:`q_bias`: the critic's Q(x_t, a_t) against the discounted return actually obtained from (x_t, a_t), on
   deterministic evaluation episodes (the overestimation check of TD3 and REDQ).
-- :class:`DiagnosticsCallback`: both of the above, and the batch diagnostics of :meth:`sb3_epr.EPR.diagnose`,
+- :func:`batch_diagnostics`: eq. 18's terms and accuracy, ranks, gradient norms into f and the heads' gap on one
+  batch (what :meth:`sb3_epr.EPR.diagnose` returns).
+- :class:`DiagnosticsCallback`: :func:`q_bias`, and the batch diagnostics of :meth:`sb3_epr.EPR.diagnose`,
   every ``eval_freq`` steps, logged as ``diagnostics/<name>`` and appended to a JSON-lines file.
 
 :meth:`sb3_epr.EPR.train` also logs the batch diagnostics as ``train/<name>`` every ``diagnostics_interval``
@@ -23,13 +25,39 @@ import pathlib
 import random
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, Protocol, cast
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_epr.common.history import HistoryState
+from sb3_epr.epr.losses import energy_contrastive_loss, energy_terms, scale_gradient, soft_q_loss
+from sb3_epr.epr.policies import EPRPolicy
+
+
+class DiagnosedModel(Protocol):
+    """What :func:`q_bias` and :class:`DiagnosticsCallback` read of the model (EPR implements it)."""
+
+    @property
+    def policy(self) -> EPRPolicy: ...
+
+    @property
+    def gamma(self) -> float: ...
+
+    @property
+    def device(self) -> th.device: ...
+
+    @property
+    def updates_begun(self) -> bool: ...
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: np.ndarray | None = None, deterministic: bool = False
+    ) -> tuple[np.ndarray, HistoryState]: ...
+
+    def diagnose(self) -> dict[str, float]: ...
 
 
 def effective_rank(matrix: th.Tensor) -> float:
@@ -85,7 +113,7 @@ def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
     return returns
 
 
-def q_bias(model: Any, env: VecEnv, n_episodes: int, gamma: float | None = None) -> dict[str, float]:
+def q_bias(model: DiagnosedModel, env: VecEnv, n_episodes: int, gamma: float | None = None) -> dict[str, float]:
     """
     Q(x_t, a_t) (the min over the critic heads, as the TD target reads it) against the discounted return G_t
     obtained from there, over ``n_episodes`` deterministic episodes of ``env``.
@@ -151,6 +179,73 @@ def q_bias(model: Any, env: VecEnv, n_episodes: int, gamma: float | None = None)
     )
 
 
+def batch_diagnostics(
+    policy: EPRPolicy,
+    f_normalized: th.Tensor,
+    g_positive: th.Tensor,
+    g_negatives: th.Tensor,
+    target_q: th.Tensor,
+    ent_coef: th.Tensor,
+    energy_lambda: float,
+    normalization_coef: float,
+    td_gradient_scale: float | None,
+) -> dict[str, float]:
+    """
+    The diagnostics of one batch (what :meth:`sb3_epr.EPR.diagnose` returns):
+
+    - ``contrastive_accuracy``: the share of rows whose own o_{t+1} has the highest energy f~^T g among eq. 18's
+      negatives (chance is 1/m);
+    - ``energy_positive`` and ``energy_log_partition_sq``: eq. 18's two terms apart, the mean positive energy
+      f~^T g(o_{t+1}) + lambda and the mean squared log partition (before its weight alpha);
+    - ``phi_effective_rank``: :func:`effective_rank` of the batch's phi(x_t, a_t) (its positive mean direction
+      dominates it), ``phi_effective_rank_centered`` the same of phi minus its batch mean, and
+      ``f_effective_rank`` that of f~;
+    - ``f_grad_norm_td`` and ``f_grad_norm_representation``: the norms of the gradients that the TD loss and
+      eq. 18 send into f (the TD one after ``critic_encoder_grad_scale``, and 0 when it sends none);
+    - ``q_mean``, ``q_target_mean`` and ``q_head_gap``: the mean Q(x_t, a_t) of the heads, the mean TD target (no
+      bonus) and the mean |Q_1 - Q_2| between the first two heads (how much clipped double Q clips);
+    - ``ent_coef``: SAC's entropy coefficient alpha_ent.
+
+    With an f per head, the accuracy is over every head and the ranks are those of the first head.
+
+    :param policy: the model's policy
+    :param f_normalized: f~(x_t, a_t) from the online f, with its graph
+    :param g_positive: g(o_{t+1}) of each row
+    :param g_negatives: g(o_i) of eq. 18's negatives
+    :param target_q: the TD target y (no bonus)
+    :param ent_coef: alpha_ent
+    :param energy_lambda: lambda
+    :param normalization_coef: alpha of eq. 18
+    :param td_gradient_scale: the factor on the TD gradient into f (None: the TD loss does not train f)
+    """
+    positive, log_partition, energies = energy_terms(f_normalized, g_positive, g_negatives, energy_lambda)
+    loss = energy_contrastive_loss(f_normalized, g_positive, g_negatives, energy_lambda, normalization_coef)
+    phi = policy.random_features(scale_gradient(f_normalized, 1.0 if td_gradient_scale is None else td_gradient_scale))
+    q = policy.critic(phi)
+    f_parameters = list(policy.history_encoder.parameters())
+    rows = th.arange(len(energies), device=energies.device)  # row i's own o_{t+1} is negative i
+    if energies.dim() == 3:  # an f per head
+        rows = rows.unsqueeze(1)
+        phi, f_normalized = phi[:, 0], f_normalized[:, 0]
+    values = {
+        "contrastive_accuracy": float((energies.argmax(dim=-1) == rows).float().mean()),
+        "energy_positive": float(positive.detach().mean()),
+        "energy_log_partition_sq": float(log_partition.detach().pow(2).mean()),
+        "phi_effective_rank": effective_rank(phi),
+        "phi_effective_rank_centered": effective_rank(phi - phi.mean(dim=0, keepdim=True)),
+        "f_effective_rank": effective_rank(f_normalized),
+        "f_grad_norm_representation": gradient_norm(loss, f_parameters, retain_graph=True),
+        "f_grad_norm_td": 0.0,
+        "q_mean": float(q.detach().mean()),
+        "q_target_mean": float(target_q.mean()),
+        "q_head_gap": float((q[:, 0] - q[:, 1]).detach().abs().mean()) if q.shape[1] > 1 else 0.0,
+        "ent_coef": float(ent_coef.reshape(-1)[0]),
+    }
+    if td_gradient_scale is not None:
+        values["f_grad_norm_td"] = gradient_norm(soft_q_loss(q, target_q), f_parameters)
+    return values
+
+
 class DiagnosticsCallback(BaseCallback):
     """
     Every ``eval_freq`` env steps (after the warm-up): :func:`q_bias` on ``n_eval_episodes`` deterministic episodes
@@ -196,14 +291,19 @@ class DiagnosticsCallback(BaseCallback):
         if self.log_path is not None:
             self.log_path.mkdir(parents=True, exist_ok=True)
 
+    @property
+    def diagnosed(self) -> DiagnosedModel:
+        return cast(DiagnosedModel, self.model)
+
     def _on_step(self) -> bool:
-        if self.n_calls % self.eval_freq != 0 or not self.model.updates_begun:  # type: ignore[attr-defined]
+        model = self.diagnosed
+        if self.n_calls % self.eval_freq != 0 or not model.updates_begun:
             return True
         assert self.eval_env is not None
-        with preserved_rng(self.model.device):
+        with preserved_rng(model.device):
             record: dict[str, float] = {"timesteps": float(self.num_timesteps)}
-            record.update(q_bias(self.model, self.eval_env, self.n_eval_episodes))
-            record.update(self.model.diagnose())  # type: ignore[attr-defined]
+            record.update(q_bias(model, self.eval_env, self.n_eval_episodes))
+            record.update(model.diagnose())
         self.records.append(record)
         for name, value in record.items():
             if name != "timesteps":

@@ -53,14 +53,7 @@ from sb3_epr.common.vec_env import watch_subproc_workers
 from sb3_epr.epr import diagnostics, offline
 from sb3_epr.epr.arguments import check_arguments
 from sb3_epr.epr.finite_guard import FiniteStateGuard
-from sb3_epr.epr.losses import (
-    energy_contrastive_loss,
-    energy_terms,
-    scale_gradient,
-    soft_actor_loss,
-    soft_q_loss,
-    soft_td_target,
-)
+from sb3_epr.epr.losses import energy_contrastive_loss, scale_gradient, soft_actor_loss, soft_q_loss, soft_td_target
 from sb3_epr.epr.model_files import check_epr_file
 from sb3_epr.epr.policies import CnnPolicy, EPRPolicy, MlpPolicy, MultiInputPolicy, RandomFeatureCritic
 from sb3_epr.epr.train_logs import TrainLogs
@@ -231,29 +224,11 @@ class EPR(OffPolicyAlgorithm):
             # cannot take gradients through a graph made outside the compiled step
             raise ValueError("compile_update does not support use_sde=True (gSDE); use the eager step")
         super().__init__(
-            policy,
-            env,
-            learning_rate,
-            buffer_size,
-            learning_starts,
-            batch_size,
-            tau,
-            gamma,
-            train_freq,
-            gradient_steps,
-            action_noise,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage,
-            policy_kwargs=policy_kwargs,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            device=device,
-            seed=seed,
-            use_sde=use_sde,
-            sde_sample_freq=sde_sample_freq,
-            use_sde_at_warmup=use_sde_at_warmup,
+            policy, env, learning_rate, buffer_size, learning_starts, batch_size, tau, gamma, train_freq, gradient_steps,
+            action_noise, replay_buffer_class=replay_buffer_class, replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage, policy_kwargs=policy_kwargs, stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log, verbose=verbose, device=device, seed=seed, use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq, use_sde_at_warmup=use_sde_at_warmup,
             supported_action_spaces=None,  # checked below, with a clearer message
             support_multi_env=True,
         )
@@ -785,15 +760,14 @@ class EPR(OffPolicyAlgorithm):
     def diagnose(self, data: HistoryReplayBufferSamples | None = None) -> dict[str, float]:
         """
         Read-only diagnostics of the representation and the critic on a batch: no parameter moves and the random
-        generators are restored (the keys are described in :mod:`sb3_epr.epr.diagnostics`).
+        generators are restored (see :func:`~sb3_epr.epr.diagnostics.batch_diagnostics` for each value).
 
         :param data: the batch (default: a fresh one of ``batch_size`` from the buffer)
         :return: name -> value
         """
         policy = self.policy
         with diagnostics.preserved_rng(self.device):
-            if data is None:
-                data = self.sample_batch(self.batch_size)
+            data = self.sample_batch(self.batch_size) if data is None else data
             history = policy.history_features(data.observations, data.history_actions, data.history_mask)
             with th.no_grad():
                 next_history = policy.history_features(
@@ -801,36 +775,12 @@ class EPR(OffPolicyAlgorithm):
                 )
             f_normalized = policy.embed_history(history, data.actions)
             g_positive, g_negatives = self.next_observation_embeddings(data.next_observations)
-            positive, log_partition, energies = energy_terms(f_normalized, g_positive, g_negatives, self.energy_lambda)
-            loss = energy_contrastive_loss(
-                f_normalized, g_positive, g_negatives, self.energy_lambda, self.normalization_coef
-            )
             ent_coef = self.ent_coef_tensor if self.log_ent_coef is None else th.exp(self.log_ent_coef.detach())
             target_q = self.td_target(data, next_history, ent_coef, None, "none", 0.0)
-            phi = policy.random_features(scale_gradient(f_normalized, self.critic_encoder_grad_scale))
-            q = self.critic(phi)
-            f_parameters = list(policy.history_encoder.parameters())
-            rows = th.arange(len(energies), device=self.device)  # row i's own o_{t+1} is negative i
-            if energies.dim() == 3:  # an f per head: accuracy over every head, ranks of the first head's
-                rows = rows.unsqueeze(1)
-                phi, f_normalized = phi[:, 0], f_normalized[:, 0]
-            values = {
-                "contrastive_accuracy": float((energies.argmax(dim=-1) == rows).float().mean()),
-                "energy_positive": float(positive.detach().mean()),
-                "energy_log_partition_sq": float(log_partition.detach().pow(2).mean()),
-                "phi_effective_rank": diagnostics.effective_rank(phi),
-                "phi_effective_rank_centered": diagnostics.effective_rank(phi - phi.mean(dim=0, keepdim=True)),
-                "f_effective_rank": diagnostics.effective_rank(f_normalized),
-                "f_grad_norm_representation": diagnostics.gradient_norm(loss, f_parameters, retain_graph=True),
-                "f_grad_norm_td": 0.0,
-                "q_mean": float(q.detach().mean()),
-                "q_target_mean": float(target_q.mean()),
-                "q_head_gap": float((q[:, 0] - q[:, 1]).detach().abs().mean()) if q.shape[1] > 1 else 0.0,
-                "ent_coef": float(ent_coef.reshape(-1)[0]),
-            }
-            if self.critic_trains_encoder:
-                values["f_grad_norm_td"] = diagnostics.gradient_norm(soft_q_loss(q, target_q), f_parameters)
-        return values
+            return diagnostics.batch_diagnostics(
+                policy, f_normalized, g_positive, g_negatives, target_q, ent_coef, self.energy_lambda,
+                self.normalization_coef, self.critic_encoder_grad_scale if self.critic_trains_encoder else None,
+            )
 
     # ------------------------------------------------------------------ the bonus (BonusHost, see common.bonus)
     @property
@@ -1086,22 +1036,11 @@ class EPR(OffPolicyAlgorithm):
         path: str | pathlib.Path | io.BufferedIOBase,
         env: GymEnv | None = None,
         device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
         **kwargs: Any,
     ) -> SelfEPR:
         """
-        Load an EPR model from a zip file (see ``BaseAlgorithm.load``); a file that is not an EPR model raises
-        a ``ValueError`` naming the problem before anything is rebuilt.
+        Load an EPR model from a zip file (see ``BaseAlgorithm.load``, whose other arguments it takes); a file that is
+        not an EPR model raises a ``ValueError`` naming the problem before anything is rebuilt.
         """
         check_epr_file(path)
-        return super().load(
-            path,
-            env=env,
-            device=device,
-            custom_objects=custom_objects,
-            print_system_info=print_system_info,
-            force_reset=force_reset,
-            **kwargs,
-        )
+        return super().load(path, env=env, device=device, **kwargs)
