@@ -229,7 +229,7 @@ def test_dict_windows_with_vec_normalize(small_kwargs):
     """The Dict windows are normalized by VecNormalize key by key (the goal), the image stays raw uint8."""
     env = VecNormalize(DummyVecEnv([lambda: gym.make("FetchReachPixels-v4", width=SIZE, height=SIZE)]), norm_obs_keys=["goal"])
     model = make_model("multi_input", small_kwargs, history_length=2, env=env)
-    model.learn(small_kwargs["learning_starts"] + 5)  # windows are sampled through VecNormalize (a KeyError if a key were lost)
+    model.learn(small_kwargs["learning_starts"] + 5)  # windows are sampled through VecNormalize (its keys intact)
     assert model.num_updates == 5
     buffer = model.replay_buffer
     batch_inds = np.array([10, 20, 30])  # inside the first 50-step episode: both steps of each window are valid
