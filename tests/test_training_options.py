@@ -1,5 +1,6 @@
 """Training options that change the update schedule, and a small learning-threshold test (SB3's test_identity)."""
 
+import numpy as np
 import torch as th
 from stable_baselines3.common.envs import IdentityEnvBox
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -54,3 +55,30 @@ def test_learns_the_identity_box() -> None:
     model.learn(2500)
     mean, _ = evaluate_policy(model, IdentityEnvBox(eps=0.5, ep_length=10), n_eval_episodes=20)
     assert mean >= 9.0, mean  # 10 is every step right; a random policy gets about 2.5
+
+
+def test_each_model_keeps_the_policy_defaults_it_was_built_with(small_kwargs, tmp_path, monkeypatch):
+    """A change of EPR's policy defaults applies to new models; saved models keep their architecture and actions."""
+    import sb3_epr.epr.epr as epr_module
+
+    monkeypatch.setattr(epr_module, "DEFAULT_POLICY_KWARGS", {})
+    before = EPR("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs)
+    before.learn(small_kwargs["learning_starts"] + 5)
+    before.save(tmp_path / "before")
+    before.save(tmp_path / "without_field", exclude=["default_policy_kwargs"])  # as a file older than the field
+    obs = np.random.RandomState(0).randn(4, 3).astype(np.float32)
+    actions, _ = before.predict(obs, deterministic=True)
+
+    monkeypatch.setattr(epr_module, "DEFAULT_POLICY_KWARGS", {"encoder_per_head": True})
+    for name in ("before", "without_field"):
+        loaded = EPR.load(tmp_path / name)
+        assert not loaded.policy.encoder_per_head
+        np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], actions)
+    after = EPR("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs)
+    assert after.policy.encoder_per_head and "encoder_per_head" not in after.policy_kwargs
+    after.save(tmp_path / "after")
+    assert EPR.load(tmp_path / "after").policy.encoder_per_head
+    # The user's policy_kwargs win over the defaults; the bonus keeps one f (Sigma is built on one phi)
+    kwargs = {**small_kwargs, "policy_kwargs": {**small_kwargs["policy_kwargs"], "encoder_per_head": False}}
+    assert not EPR("MlpPolicy", "Pendulum-v1", **kwargs).policy.encoder_per_head
+    assert not EPR("MlpPolicy", "Pendulum-v1", bonus_coef=1.0, **small_kwargs).policy.encoder_per_head

@@ -23,6 +23,7 @@ EPR: Energy-based Predictive Representations, as an SB3 off-policy algorithm.
 The optimizer and Polyak steps go through :class:`~sb3_epr.common.update_steps.UpdateSteps`, eager or compiled.
 """
 
+import copy
 import functools
 import io
 import pathlib
@@ -60,6 +61,17 @@ from sb3_epr.epr.train_logs import TrainLogs
 from sb3_epr.epr.usage_checks import OnceWarnings, check_observations
 
 SelfEPR = TypeVar("SelfEPR", bound="EPR")
+
+# EPR's tuned policy defaults, given under the user's policy_kwargs (see the tuning page). Each model saves the ones
+# it was built with (``default_policy_kwargs``), so that a saved model keeps its architecture when these change.
+DEFAULT_POLICY_KWARGS: dict[str, Any] = {}
+
+# The values of the attributes that a model file may not hold (older files): the behaviour before each existed
+_ABSENT_ATTRIBUTE_VALUES: dict[str, Any] = {
+    "diagnostics_interval": 500,
+    "critic_encoder_grad_scale": 1.0,
+    "default_policy_kwargs": {},
+}
 
 # Attributes that older model files hold and that the model no longer reads (dropped when such a file loads)
 _STALE_ATTRIBUTES = ("_has_elliptical_bonus", "_bonus_mode", "_bonus_attached", "_bonus_beta")
@@ -150,9 +162,6 @@ class EPR(OffPolicyAlgorithm):
     actor: Actor
     critic: RandomFeatureCritic
     critic_target: RandomFeatureCritic
-    # The values of a loaded model whose file does not hold these arguments
-    diagnostics_interval: int = 500
-    critic_encoder_grad_scale: float = 1.0
 
     def __init__(
         self,
@@ -259,6 +268,7 @@ class EPR(OffPolicyAlgorithm):
         self.compile_update = compile_update
         self.diagnostics_interval = int(diagnostics_interval)
         self.critic_encoder_grad_scale = float(critic_encoder_grad_scale)
+        self.default_policy_kwargs = dict(DEFAULT_POLICY_KWARGS)
         self._init_runtime_state()
         if _init_setup_model:
             self._setup_model()
@@ -298,10 +308,15 @@ class EPR(OffPolicyAlgorithm):
                 "policy_kwargs encoder_per_head=True does not work with the elliptical bonus (bonus_coef > 0): Sigma "
                 "is built on one phi; use bonus_coef=0 or the shared f"
             )
-        # The policy is built with the user's policy_kwargs plus the algorithm-level ones; self.policy_kwargs keeps
-        # (and saves) only the user's, so that load(path, policy_kwargs=...) accepts the kwargs the model was made with
+        # The policy is built with the model's defaults, the user's policy_kwargs over them, and the algorithm-level
+        # ones; self.policy_kwargs keeps (and saves) only the user's, so that load(path, policy_kwargs=...) accepts
+        # the kwargs the model was made with
         user_policy_kwargs = self.policy_kwargs
-        self.policy_kwargs = {**user_policy_kwargs, **self._algorithm_policy_kwargs(user_policy_kwargs)}
+        defaults = dict(self.default_policy_kwargs)
+        if self.bonus_coef != 0.0:
+            defaults.pop("encoder_per_head", None)  # Sigma is built on one phi: the heads share f
+        algorithm_kwargs = self._algorithm_policy_kwargs(user_policy_kwargs)
+        self.policy_kwargs = {**defaults, **user_policy_kwargs, **algorithm_kwargs}
         try:
             super()._setup_model()
         finally:
@@ -1042,5 +1057,6 @@ class EPR(OffPolicyAlgorithm):
         Load an EPR model from a zip file (see ``BaseAlgorithm.load``, whose other arguments it takes); a file that is
         not an EPR model raises a ``ValueError`` naming the problem before anything is rebuilt.
         """
-        check_epr_file(path)
-        return super().load(path, env=env, device=device, **kwargs)
+        saved = check_epr_file(path)
+        absent = {name: value for name, value in _ABSENT_ATTRIBUTE_VALUES.items() if name not in saved}
+        return super().load(path, env=env, device=device, **{**copy.deepcopy(absent), **kwargs})

@@ -33,8 +33,12 @@ def _read_archive(archive: zipfile.ZipFile, what: Any) -> dict[str, Any]:
     return data
 
 
-def check_epr_file(path: str | pathlib.Path | io.BufferedIOBase) -> None:
-    """Raise a clear error if ``path`` is not a model saved by EPR (before SB3 tries to rebuild it)."""
+def check_epr_file(path: str | pathlib.Path | io.BufferedIOBase) -> set[str]:
+    """
+    Raise a clear error if ``path`` is not a model saved by EPR (before SB3 tries to rebuild it).
+
+    :return: the names of the attributes its ``data`` holds
+    """
     what = path if isinstance(path, str | pathlib.Path) else "the given stream"
     try:
         if isinstance(path, str | pathlib.Path):
@@ -68,3 +72,4 @@ def check_epr_file(path: str | pathlib.Path | io.BufferedIOBase) -> None:
         raise ValueError(
             f"{what} lacks {missing} (the parameters and optimizer states of the policy): it is incomplete"
         )
+    return set(data) - {"__archive_files__"}
