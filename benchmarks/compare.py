@@ -38,6 +38,7 @@ aggregate metrics and probability of improvement. ``--docs-page PATH`` copies th
 """
 
 import argparse
+import csv
 import json
 import os
 import pathlib
@@ -230,6 +231,33 @@ def read_evaluations(log_folder: str, spec: dict[str, Any]) -> dict[str, Any]:
     return {"timesteps": [int(t) for t in data["timesteps"]], "mean_returns": [float(r) for r in returns]}
 
 
+def evaluation_wall_times(log_folder: str, spec: dict[str, Any], timesteps: list[int], started_at: float,
+                          wall: float) -> list[float] | None:
+    """
+    Seconds from the run's start until each evaluation's result was in, from the training env's Monitor file
+    (``0.monitor.csv``: each episode's length and end time): the end of the training episode during which the
+    evaluation at step T ran (the first episode whose cumulative length reaches T), so it includes the evaluation;
+    the run's wall time for an evaluation after the last finished episode. None without a Monitor file.
+
+    :param log_folder: the run's rl-zoo3 log folder
+    :param spec: the run's spec (``algo``, ``env``)
+    :param timesteps: the evaluations' env steps
+    :param started_at: ``time.time()`` when the run started (the Monitor's times count from its own creation)
+    :param wall: the run's wall time
+    """
+    path = pathlib.Path(log_folder) / ALGOS[spec["algo"]].zoo_algo / f"{spec['env']}_1" / "0.monitor.csv"
+    if not path.exists():
+        return None
+    with path.open() as file:
+        header = json.loads(file.readline().removeprefix("#"))
+        rows = list(csv.DictReader(file))
+    offset = float(header["t_start"]) - started_at
+    ends = np.cumsum([int(row["l"]) for row in rows])
+    times = [offset + float(row["t"]) for row in rows]
+    indices = np.searchsorted(ends, timesteps, side="left")
+    return [times[i] if i < len(times) else wall for i in indices]
+
+
 def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     """
     Train one run through the rl-zoo3 launcher and return its learning curve (this is the Ray task).
@@ -244,10 +272,11 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     th.set_num_threads(spec["threads"])
     log_folder = str(pathlib.Path(spec["log_root"]) / run_key(spec["algo"], spec["env"], spec["seed"]))
     shutil.rmtree(log_folder, ignore_errors=True)  # an interrupted run starts over (run id 1)
-    start = time.perf_counter()
+    started_at, start = time.time(), time.perf_counter()
     zoo.main(zoo_arguments(spec, log_folder))
     wall = time.perf_counter() - start
     record = {**spec, **read_evaluations(log_folder, spec), "wall_s": wall, "host": platform.node()}
+    record["eval_wall_s"] = evaluation_wall_times(log_folder, spec, record["timesteps"], started_at, wall)
     if spec.get("diagnostics"):
         record["diagnostics"] = read_diagnostics(log_folder)
     return record

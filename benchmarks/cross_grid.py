@@ -6,7 +6,11 @@ other settings (EPR with ``history_length:8``, SAC on ``HistoryWrapper(horizon=8
 own folder. This script reads the run files of such grids (nothing is trained) and puts them in one table, with the
 same statistics as ``compare``: per env, the IQM over seeds of each run's score (the mean of its last
 ``--final-evals`` evaluations) and its 95% stratified bootstrap CI; rliable's probability that the first row beats
-each other row, on the envs they share; the ratio of the IQMs; env steps per second of wall time.
+each other row, on the envs they share; the ratio of the IQMs; env steps per second of wall time. A second table
+gives the wall time the first row's runs took to reach each other row's final IQM (their trailing score, the mean
+of their last ``--final-evals`` evaluations so far, read at each evaluation; runs that ``compare`` stored with
+their evaluations' wall times), next to that row's own run time. The learning curves go to
+``learning_curves.png``.
 
 Example (the window study of ``docs/guide/pomdp_mujoco.md``)::
 
@@ -18,6 +22,7 @@ Example (the window study of ``docs/guide/pomdp_mujoco.md``)::
 
 import argparse
 import glob
+import math
 import pathlib
 import shlex
 import sys
@@ -36,6 +41,7 @@ from benchmarks.protocol import (
     interval_text,
     iqm_intervals,
     markdown_table,
+    plot_curves,
     write_json,
     write_text,
 )
@@ -93,6 +99,56 @@ def row_scores(runs: list[RunResult], final_evals: int) -> dict[str, np.ndarray]
     return {env_id: np.array([score for _, score in sorted(pairs)]) for env_id, pairs in scores.items()}
 
 
+def time_to_score(run: RunResult, target: float, final_evals: int) -> float | None:
+    """
+    Wall seconds from the run's start until its trailing score (the mean of its last ``final_evals`` evaluations
+    so far) first reaches ``target``: ``math.inf`` if it never does, None if the run file has no evaluation wall
+    times (``extra["eval_wall_s"]``, written by ``compare``).
+
+    :param run: the run
+    :param target: the return to reach
+    :param final_evals: evaluations in the trailing score
+    """
+    times = run.extra.get("eval_wall_s")
+    if not times:
+        return None
+    returns = np.asarray(run.mean_returns, dtype=float)
+    for k in range(final_evals - 1, len(returns)):
+        if returns[k - final_evals + 1 : k + 1].mean() >= target:
+            return float(times[k])
+    return math.inf
+
+
+def times_to_scores(rows: dict[str, list[RunResult]], per_env: dict[str, dict[str, Any]],
+                    final_evals: int) -> dict[str, dict[str, Any]]:
+    """
+    Label -> env -> the first row's wall time to that row's final IQM: ``target`` (the IQM), ``times`` (per seed of
+    the first row; inf: never reached), ``median`` (over seeds, inf if half or more never reached it), ``reached``,
+    and ``row_wall_s`` (the median wall time of that row's runs). Only where every run of the first row on the env
+    has evaluation wall times.
+    """
+    first = next(iter(rows))
+    table: dict[str, dict[str, Any]] = {}
+    for label, runs in list(rows.items())[1:]:
+        for env_id, cells in per_env.items():
+            ours = [run for run in rows[first] if run.env == env_id]
+            theirs = [run for run in runs if run.env == env_id]
+            if label not in cells or not ours or not theirs:
+                continue
+            target = cells[label]["iqm"]
+            times = [time_to_score(run, target, final_evals) for run in sorted(ours, key=lambda r: r.seed)]
+            if any(t is None for t in times):
+                continue
+            table.setdefault(label, {})[env_id] = {
+                "target": target,
+                "times": times,
+                "median": float(np.median(times)),
+                "reached": sum(math.isfinite(t) for t in times),  # type: ignore[arg-type]
+                "row_wall_s": float(np.median([run.wall_s for run in theirs])),
+            }
+    return table
+
+
 def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, reps: int = 2000) -> dict[str, Any]:
     """
     The table's numbers.
@@ -140,6 +196,7 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
         "probability_of_improvement": probability,
         "iqm_ratio": ratios,
         "steps_per_second": steps_per_second,
+        "time_to_score": times_to_scores(rows, per_env, final_evals),
         "scores": {label: {e: s.tolist() for e, s in cells.items()} for label, cells in scores.items()},
     }
 
@@ -166,6 +223,35 @@ def markdown(summary: dict[str, Any], header: str) -> str:
     return markdown_table(header, columns, rows)
 
 
+def time_markdown(summary: dict[str, Any], final_evals: int) -> str | None:
+    """The time-to-score table in Markdown (None when no row has one)."""
+    first, times = summary["first"], summary["time_to_score"]
+    rows = []
+    for label, cells in times.items():
+        for env_id, cell in cells.items():
+            median = cell["median"]
+            rows.append([
+                label,
+                env_id,
+                f"{cell['target']:.1f}",
+                "not reached" if not math.isfinite(median) else f"{median:.0f}",
+                f"{cell['reached']} of {len(cell['times'])}",
+                f"{cell['row_wall_s']:.0f}",
+                "—" if not math.isfinite(median) else f"{median / cell['row_wall_s']:.2f}",
+            ])  # fmt: skip
+    if not rows:
+        return None
+    header = (
+        f"Wall time (s) until {first}'s trailing score (the mean of its last {final_evals} evaluations so far) first"
+        f" reaches each row's final IQM, median over {first}'s seeds (the end of the training episode during which"
+        " that evaluation ran), next to the median wall time of the row's own runs. Wall times depend on the"
+        " machine's load: compare runs that ran side by side."
+    )
+    columns = ["row", "env", "row's final IQM", f"{first}'s time to it (s)", f"{first}'s seeds that reach it",
+               "row's run time (s)", "ratio"]
+    return markdown_table(header, columns, rows)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = arguments(__doc__, required=("out",), final_evals=FINAL_EVALS, reps=2000, docs_page=None, docs_block="cross_grid")
     parser.add_argument("--row", nargs=2, action="append", required=True, metavar=("LABEL", "GLOB"),
@@ -189,6 +275,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f" benchmarks.cross_grid {command}`."
     )
     table = markdown(summary, header)
+    times = time_markdown(summary, args.final_evals)
+    if times is not None:
+        table = f"{table}\n\n{times}"
+    panels = {e: {label: [run for run in runs if run.env == e] for label, runs in rows.items()} for e in summary["envs"]}
+    plot_curves(panels, args.out / "learning_curves.png", reps=args.reps)
     write_text(args.out / "cross_grid.md", table)
     report = {"rows": dict(args.row), "final_evals": args.final_evals, "reps": args.reps, "summary": summary}
     write_json(args.out / "cross_grid.json", report)

@@ -142,3 +142,19 @@ def test_plot_curves_writes_a_png(tmp_path):
     runs = [RunResult("a", "e", s, [1, 2, 3], [0.0, 1.0 + s, 2.0], unit="gradient steps") for s in range(3)]
     path = plot_curves({"panel": {"a": runs, "b": runs[:1]}}, tmp_path / "c.png", reps=50, references={"goal": 1.5})
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_run_records_when_each_evaluation_was_in(tmp_path):
+    """compare.run_one, a real tiny rl-zoo3 run: each evaluation's wall time comes from the training Monitor."""
+    spec = dict(algo="epr", env="Pendulum-v1", seed=0, steps=300, eval_freq=100, eval_episodes=1,
+                epr_config="zoo_configs/epr.yml", threads=1, device="cpu", log_root=str(tmp_path),
+                params=["learning_starts:50", "batch_size:32", "n_random_features:16", "embedding_dim:8",
+                        "policy_kwargs:dict(net_arch=dict(pi=[16], f=[16], g=[16], qf=[16]))"])  # fmt: skip
+    run = compare.run_result(compare.run_one(spec))
+    assert run.timesteps == [100, 200, 300]
+    times = run.extra["eval_wall_s"]
+    # Pendulum's episodes are 200 steps: the evaluations at 100 and 200 ran during the first episode, and the one at
+    # 300 after the last finished episode (the run's wall time)
+    assert 0.0 < times[0] == times[1] < times[2] == run.wall_s
+    stored = compare.load_run(compare.write_json(tmp_path / "run.json", run.to_json()))
+    assert stored.extra["eval_wall_s"] == times

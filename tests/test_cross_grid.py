@@ -1,6 +1,7 @@
 """benchmarks.cross_grid: rows from several grids' run files in one table, and its refusals."""
 
 import json
+import math
 import pathlib
 import shlex
 
@@ -78,3 +79,29 @@ def test_refusals(tmp_path):
     with pytest.raises(ValueError, match="two runs of A-v0 with seed 0"):
         cross_grid.load_row("mixed", str(tmp_path / "c" / "runs" / "*.json"))
     assert not (tmp_path / "out").exists()  # nothing written for a refused command
+
+
+def test_wall_time_to_each_rows_score(tmp_path):
+    """The first row's time to another row's final IQM, from its runs' evaluation wall times."""
+    curves = {0: [0.0, 5.0, 20.0, 30.0], 1: [0.0, 30.0, 30.0, 30.0], 2: [0.0, 0.0, 0.0, 0.0]}
+    for seed, curve in curves.items():
+        write_run(tmp_path / "epr", "epr", seed, curve, steps=400)
+        path = tmp_path / "epr" / "runs" / f"epr__A-v0__{seed}.json"
+        record = json.loads(path.read_text())
+        record["extra"]["eval_wall_s"] = [1.0, 2.0, 3.0, 4.0]
+        path.write_text(json.dumps(record))
+        write_run(tmp_path / "sac", "sac", seed, [12.0, 12.0, 12.0, 12.0], steps=400)  # final IQM 12
+    report = cross_grid.main(["--row", "EPR", str(tmp_path / "epr" / "runs" / "*.json"),
+                              "--row", "SAC", str(tmp_path / "sac" / "runs" / "*.json"),
+                              "--final-evals", "2", "--reps", "100", "--out", str(tmp_path / "out")])
+    cell = report["summary"]["time_to_score"]["SAC"]["A-v0"]
+    # trailing means over 2 evaluations: seed 0 reaches 12 at the third (12.5), seed 1 at the second, seed 2 never
+    assert cell["times"] == [3.0, 2.0, math.inf] and cell["median"] == 3.0 and cell["reached"] == 2
+    assert cell["row_wall_s"] == 10.0
+    table = (tmp_path / "out" / "cross_grid.md").read_text()
+    assert "| SAC | A-v0 | 12.0 | 3 | 2 of 3 | 10 | 0.30 |" in table
+    assert (tmp_path / "out" / "learning_curves.png").stat().st_size > 0
+    # runs without evaluation wall times (older run files): no time table
+    older = cross_grid.summarize({"SAC": cross_grid.load_row("SAC", str(tmp_path / "sac" / "runs" / "*.json")),
+                                  "EPR": cross_grid.load_row("EPR", str(tmp_path / "epr" / "runs" / "*.json"))})
+    assert older["time_to_score"] == {}
