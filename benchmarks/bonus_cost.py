@@ -17,7 +17,7 @@ import time
 import numpy as np
 import torch as th
 
-from benchmarks.protocol import arguments, print_table, write_json
+from benchmarks.protocol import arguments, paper_critic, print_table, write_json
 from benchmarks.speed import PAPER_EPR  # the paper's network sizes, in one place
 from sb3_epr import EPR
 from sb3_epr.common.bonus import ConfidenceBonusCallback
@@ -36,7 +36,7 @@ def measure(n: int, updates: int, rounds: int, refresh_interval: int, paper: boo
     """:param paper: the paper's network sizes (speed.py's PAPER_EPR, n = 1024) instead of the CPU defaults"""
     sizes = {**PAPER_EPR, "n_random_features": n} if paper else {"n_random_features": n}
     model = EPR("MlpPolicy", "Pendulum-v1", learning_starts=1000, seed=0, bonus_refresh_interval=refresh_interval,
-                **sizes)
+                **paper_critic(**sizes))  # Sigma needs one phi: the heads share f
     model.learn(1001)  # fills the buffer with 1001 transitions
     callback = ConfidenceBonusCallback(bonus_coef=1.0)
     with model.bonus_state.mode_scope("optimistic"):  # train() by hand, as learn() runs it (UCB)

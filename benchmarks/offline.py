@@ -30,7 +30,7 @@ from stable_baselines3 import SAC
 from torch.nn import functional as F
 
 from benchmarks.protocol import EvalProtocol, RunResult, arguments, evaluate, group_runs, plot_curves, print_table
-from benchmarks.protocol import save_results, seed_statistics
+from benchmarks.protocol import paper_critic, save_results, seed_statistics
 from sb3_epr import EPR
 
 RESULTS = pathlib.Path(__file__).parent / "results"
@@ -142,7 +142,7 @@ def offline_run(dataset: object, beta: float, seed: int, args: argparse.Namespac
     :return: the run, its ``timesteps`` in gradient steps; ``extra["eval_std"]`` each evaluation's std
     """
     model = EPR("MlpPolicy", ENV_ID, seed=seed, bonus_coef=beta, bonus_ridge=args.ridge,
-                bonus_refresh_interval=args.refresh_interval)
+                bonus_refresh_interval=args.refresh_interval, **paper_critic())  # every beta: the same critic
     eval_env = gym.make(ENV_ID)
     eval_env.reset(seed=2000 + seed)
 

@@ -27,7 +27,7 @@ import numpy as np
 import torch as th
 
 from benchmarks.offline import ENV_ID, behaviour_dataset  # the same dataset builder as the offline benchmark
-from benchmarks.protocol import arguments, evaluate, print_table, write_json
+from benchmarks.protocol import arguments, evaluate, paper_critic, print_table, write_json
 from benchmarks.speed import PAPER_EPR  # the paper's network sizes
 from sb3_epr import EPR
 from sb3_epr.common.bonus import ConfidenceBonusCallback
@@ -92,7 +92,8 @@ def main() -> None:
     for beta in args.betas:
         sizes: dict[str, Any] = PAPER_EPR if args.paper_sizes else {}
         model = EPR(
-            "MlpPolicy", ENV_ID, seed=args.seed, bonus_coef=beta, bonus_ridge=0.01, bonus_refresh_interval=500, **sizes
+            "MlpPolicy", ENV_ID, seed=args.seed, bonus_coef=beta, bonus_ridge=0.01, bonus_refresh_interval=500,
+            **paper_critic(**sizes),  # every beta: the same critic (Sigma needs one phi)
         )
         model.learn_offline(dataset, gradient_steps=args.gradient_steps, log_interval=0)
         eval_env = gym.make(ENV_ID)

@@ -31,6 +31,19 @@ from sb3_epr.common.atomic_files import atomic_write
 FINAL_EVALS = 4  # the paper scores a run by the mean of its last 4 evaluations
 
 
+def paper_critic(**kwargs: Any) -> dict[str, Any]:
+    """
+    EPR's keyword arguments with the paper's critic: one f shared by the critic heads (``encoder_per_head=False``,
+    merged into ``policy_kwargs``) and the full TD gradient into f (``critic_encoder_grad_scale=1.0``). The
+    benchmarks of the bonus, of offline learning and of speed measure this critic: Sigma needs one phi, and their
+    arms must share one architecture.
+
+    :param kwargs: EPR's other keyword arguments (``policy_kwargs`` is copied, not changed)
+    """
+    policy_kwargs = {**kwargs.pop("policy_kwargs", {}), "encoder_per_head": False}
+    return {"critic_encoder_grad_scale": 1.0, **kwargs, "policy_kwargs": policy_kwargs}
+
+
 @dataclass(frozen=True)
 class EvalProtocol:
     """

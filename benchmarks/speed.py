@@ -17,6 +17,9 @@ against the machine's matmul rate at the same shapes, and replay-buffer bytes pe
 3. Buffer bytes per stored step for L = 1 and L = 8, against SB3's ReplayBuffer (Pendulum-v1 and HalfCheetah-v5
    spaces).
 
+EPR is measured with the paper's critic (``benchmarks.protocol.paper_critic``: one f shared by the heads); EPR's
+default f per head runs two copies of f, at about 1.4 times the wall time at the CPU defaults.
+
 ``--compile`` measures ``EPR(compile_update=True)`` instead (writes benchmarks/results/speed_compile.json):
 updates/s compiled and eager at the defaults and at the paper's sizes (interleaved round by round, with the
 fraction of the matmul rate at the paper's sizes), the compile time (the first compiled train(1) call minus one
@@ -41,13 +44,13 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
-from benchmarks.protocol import arguments, print_table, write_json
+from benchmarks.protocol import arguments, paper_critic, print_table, write_json
 from benchmarks.image_buffer_memory import array_bytes  # the buffer's numpy bytes, counted in one place
 from sb3_epr import EPR
 from sb3_epr.common.buffers import HistoryReplayBuffer
 
 RESULTS = pathlib.Path(__file__).parent / "results"
-PAPER_EPR = dict(
+PAPER_EPR = paper_critic(
     embedding_dim=256,
     n_random_features=1024,
     policy_kwargs=dict(net_arch=dict(pi=[256, 256], f=[1024, 1024, 1024], g=[1024, 1024, 1024], qf=[1024])),
@@ -85,7 +88,7 @@ def interleaved(first: BaseAlgorithm, second: BaseAlgorithm, rounds: int, n_upda
 
 
 def equal_widths(device: str, rounds: int, n_updates: int) -> dict[str, Any]:
-    epr = filled(EPR("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=device))
+    epr = filled(EPR("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=device, **paper_critic()))
     sac = filled(
         SAC("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=device, policy_kwargs=dict(net_arch=[256, 256]))
     )
@@ -187,9 +190,10 @@ def compile_seconds(model: EPR, eager_update_seconds: float) -> float:
 
 def compiled_updates(device: str, rounds: int, n_updates: int, sizes: dict[str, Any], label: str) -> dict[str, Any]:
     """Updates/s of EPR eager and compiled at the same sizes, interleaved round by round; compile time; break-even."""
-    eager = filled(EPR("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=device, **sizes))
+    eager = filled(EPR("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=device, **paper_critic(**sizes)))
     compiled = filled(
-        EPR("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=device, compile_update=True, **sizes)
+        EPR("MlpPolicy", "Pendulum-v1", learning_starts=10_000, seed=0, device=device, compile_update=True,
+            **paper_critic(**sizes))
     )
     eager.train(2, 256)  # warm up
     eager_update = 1.0 / updates_per_second(eager, 2)
@@ -239,8 +243,8 @@ def whole_loop(device: str, rounds: int, steps: int, with_sac_compiled: bool) ->
     warm-up (and the compile), interleaved round by round.
     """
     models: dict[str, BaseAlgorithm] = {
-        "epr_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True),
-        "epr_eager": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device),
+        "epr_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True, **paper_critic()),
+        "epr_eager": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, **paper_critic()),
         "sac_eager": SAC("MlpPolicy", "Pendulum-v1", seed=0, device=device),
     }
     if with_sac_compiled:

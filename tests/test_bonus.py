@@ -81,6 +81,21 @@ def test_bad_bonus_arguments_raise_before_training():
         BonusSettings(schedule="sometimes")
 
 
+def test_a_bonus_on_a_model_with_an_f_per_head_is_refused_before_training(small_kwargs):
+    """EPR's default f per head (bonus_coef = 0) has a phi per head: a bonus callback is refused at the start."""
+    donor = EPR("MlpPolicy", "Pendulum-v1", seed=1, **small_kwargs)
+    donor.learn(40)  # 40 random transitions for the offline run
+    model = EPR("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs)
+    assert model.policy.encoder_per_head
+    for run in (lambda cb: model.learn(100, callback=cb),
+                lambda cb: model.learn_offline(donor.replay_buffer, 10, callback=cb)):
+        with pytest.raises(ValueError, match=r"needs one phi.*bonus_coef > 0.*encoder_per_head=False"):
+            run(ConfidenceBonusCallback(bonus_coef=1.0))
+        assert model.num_timesteps == 0 and model.num_updates == 0
+    model.learn(60, callback=ConfidenceBonusCallback(bonus_coef=0.0))  # beta = 0: nothing to build, it trains
+    assert model.num_updates > 0
+
+
 def _trained(small_kwargs, **kwargs):
     model = EPR("MlpPolicy", "Pendulum-v1", seed=0, **{**small_kwargs, "learning_starts": 100}, **kwargs)
     model.learn(150)

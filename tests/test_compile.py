@@ -2,7 +2,7 @@
 compile_update: the whole gradient step as one compiled graph, the same numbers as eager, the saved flag and the
 eager fallback.
 
-COMPILE TESTS: two of them compile a tiny model with inductor (about 20 s each on a busy 2-core machine); the
+COMPILE TESTS: three of them compile a tiny model with inductor (about 20 s each on a busy 2-core machine); the
 others only trace it (a few seconds) or make the compile attempt fail on purpose (no compiling at all).
 """
 
@@ -48,7 +48,8 @@ def eager_reference():
     from tests.conftest import SMALL
 
     th.set_num_threads(1)
-    small = {**SMALL, "policy_kwargs": {**SMALL["policy_kwargs"]}}
+    # the paper's critic (one f shared by the heads): its round-off stays near float precision for many updates
+    small = {**SMALL, "policy_kwargs": {**SMALL["policy_kwargs"], "encoder_per_head": False}}
     model = _model(small, False)
     return small, model, _updates(model, 50)
 
@@ -89,6 +90,21 @@ def test_same_numbers_as_eager(eager_reference):
     # Adam's step counts went on in the optimizers' own state (what save/load keeps)
     step = next(iter(model.policy.critic_optimizer.state.values()))["step"]
     assert float(step) == float(next(iter(eager.policy.critic_optimizer.state.values()))["step"]) == 70
+
+
+def test_same_numbers_as_eager_with_an_f_per_head(small_kwargs):
+    """EPR's default f per head, compiled: eager's losses and parameters within round-off (looser than the shared f)."""
+    assert EPR("MlpPolicy", "Pendulum-v1", **small_kwargs).policy.encoder_per_head  # the default
+    eager = _model(small_kwargs, False)
+    eager_losses = _updates(eager, 20)
+    model = _model(small_kwargs, True)
+    assert model.update_is_compiled
+    losses = _updates(model, 20)
+    # Round-off grows faster here: from the second update, Adam's normalised steps of the small actor amplify the
+    # compiled kernels' last-bit differences (seen: 1e-5 in the actor's weights after 3 updates, 1.2% at most in a loss
+    # after 25 updates; a wrong draw, learning rate or head gives differences of order 1)
+    np.testing.assert_allclose(losses, eager_losses, rtol=5e-2, atol=2e-2)
+    assert _max_parameter_difference(eager, model) < 1e-3  # seen: 2.4e-4 after 70 updates
 
 
 def test_reduce_overhead_path_runs_on_cpu(eager_reference):

@@ -174,3 +174,13 @@ def test_critic_encoder_grad_scale_scales_the_td_gradient_into_f() -> None:
     assert ratio == pytest.approx(0.1, rel=1e-4)
     with pytest.raises(ValueError, match="critic_encoder_grad_scale"):
         EPR("MlpPolicy", "Pendulum-v1", critic_encoder_grad_scale=0.0)
+
+
+def test_the_default_gradient_scale_is_the_tuned_one_without_the_bonus_and_the_papers_with_it(tmp_path) -> None:
+    assert EPR("MlpPolicy", "Pendulum-v1", **SMALL).critic_encoder_grad_scale == 0.1  # "per-head f"
+    with_bonus = EPR("MlpPolicy", "Pendulum-v1", bonus_coef=1.0, **SMALL)
+    assert with_bonus.critic_encoder_grad_scale == 1.0 and not with_bonus.policy.encoder_per_head  # the paper's critic
+    chosen = EPR("MlpPolicy", "Pendulum-v1", bonus_coef=1.0, critic_encoder_grad_scale=0.5, **SMALL)
+    assert chosen.critic_encoder_grad_scale == 0.5  # an explicit value wins
+    chosen.save(tmp_path / "chosen")
+    assert EPR.load(tmp_path / "chosen").critic_encoder_grad_scale == 0.5  # the resolved value is saved

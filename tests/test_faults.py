@@ -121,6 +121,9 @@ def test_nan_reset_observation_is_refused(small_kwargs):
 
 
 def test_non_finite_losses_stop_with_the_last_finite_parameters(small_kwargs, tmp_path):
+    # observations of 1e20: eq. 18 of one f shared by the heads overflows at the first update (with an f per head
+    # the losses stay finite, about 1e36, at any float32 scale)
+    small_kwargs["policy_kwargs"]["encoder_per_head"] = False
     model = EPR("MlpPolicy", Scaled(gym.make("Pendulum-v1"), 1e20), seed=0, **small_kwargs)
     start = {name: value.clone() for name, value in model.policy.state_dict().items()}
     with pytest.raises(FloatingPointError, match=r"train/\w+_loss became (nan|inf) at update 1\b"):

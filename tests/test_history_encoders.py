@@ -15,6 +15,7 @@ from rl_zoo3.wrappers import HistoryWrapper
 from stable_baselines3 import SAC
 
 from sb3_epr import EPR
+from sb3_epr.epr.policies import EncoderPerHead
 from sb3_epr.common.history_encoders import (
     FlattenSequenceEncoder,
     GRUSequenceEncoder,
@@ -243,10 +244,18 @@ def test_window_steps_splits_the_flat_window():
 
 def test_default_f_is_the_mlp_over_the_window(small_kwargs):
     model = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=3, **small_kwargs)
-    f = model.policy.history_encoder
-    assert isinstance(f, th.nn.Sequential) and model.policy.history_encoder_arch == "mlp"
-    # 3 observations (3), the 2 actions between them, the mask (3), and a_t
-    assert f[0].in_features == 3 * 3 + 2 * 1 + 3 + 1
+    # EPR's default: an f per critic head, each one the MLP over the window
+    per_head = model.policy.history_encoder
+    assert isinstance(per_head, EncoderPerHead) and model.policy.history_encoder_arch == "mlp"
+    assert len(per_head.encoders) == model.policy.n_critics == 2
+    for f in per_head.encoders:
+        assert isinstance(f, th.nn.Sequential)
+        # 3 observations (3), the 2 actions between them, the mask (3), and a_t
+        assert f[0].in_features == 3 * 3 + 2 * 1 + 3 + 1
+    assert per_head.encoders[0][0].weight.data_ptr() != per_head.encoders[1][0].weight.data_ptr()
+    small_kwargs["policy_kwargs"]["encoder_per_head"] = False  # the paper's f, shared by the heads
+    shared = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=3, **small_kwargs).policy.history_encoder
+    assert isinstance(shared, th.nn.Sequential) and shared[0].in_features == 3 * 3 + 2 * 1 + 3 + 1
     with pytest.raises(ValueError, match=r"history_encoder must be one of \['mlp', 'gru', 'transformer'\]"):
         EPR("MlpPolicy", "PendulumNoVel-v1", policy_kwargs=dict(history_encoder="lstm"))
     with pytest.raises(ValueError, match="history_encoder_kwargs"):
@@ -258,13 +267,17 @@ def test_epr_with_a_sequence_encoder_learns_saves_loads_and_predicts(small_kwarg
     small_kwargs["policy_kwargs"].update(history_encoder=name, history_encoder_kwargs=SEQUENCE_ENCODERS[name])
     model = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=3, seed=0, **small_kwargs)
     policy = model.policy
-    assert isinstance(policy.history_encoder, WindowEmbedding) and isinstance(policy.history_encoder_target, WindowEmbedding)
-    assert policy.history_encoder.head[0].in_features == 8 + 1  # the encoder's features and a_t: no L-wide input
-    before = {k: v.clone() for k, v in policy.history_encoder.encoder.state_dict().items()}
+    # EPR's default: an f per critic head (f_1, f_2), each a sequence encoder and its head
+    assert isinstance(policy.history_encoder, EncoderPerHead) and isinstance(policy.history_encoder_target, EncoderPerHead)
+    heads, target_heads = policy.history_encoder.encoders, policy.history_encoder_target.encoders
+    assert len(heads) == len(target_heads) == 2 and all(isinstance(f, WindowEmbedding) for f in [*heads, *target_heads])
+    assert all(f.head[0].in_features == 8 + 1 for f in heads)  # the encoder's features and a_t: no L-wide input
+    before = [{k: v.clone() for k, v in f.encoder.state_dict().items()} for f in heads]
     model.learn(200)
-    # f's sequence encoder is trained (by eq. 18 and the critic), and its target follows
-    assert any(not th.equal(v, policy.history_encoder.encoder.state_dict()[k]) for k, v in before.items())
-    assert any(not th.equal(v, policy.history_encoder_target.encoder.state_dict()[k]) for k, v in before.items())
+    # each f's sequence encoder is trained (by eq. 18 and the critic), and its target follows
+    for f, target, start in zip(heads, target_heads, before, strict=True):
+        assert any(not th.equal(v, f.encoder.state_dict()[k]) for k, v in start.items())
+        assert any(not th.equal(v, target.encoder.state_dict()[k]) for k, v in start.items())
 
     model.save(tmp_path / "model")
     loaded = EPR.load(tmp_path / "model", env=gym.make("PendulumNoVel-v1"), device="cpu")

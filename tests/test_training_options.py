@@ -65,7 +65,8 @@ def test_each_model_keeps_the_policy_defaults_it_was_built_with(small_kwargs, tm
     before = EPR("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs)
     before.learn(small_kwargs["learning_starts"] + 5)
     before.save(tmp_path / "before")
-    before.save(tmp_path / "without_field", exclude=["default_policy_kwargs"])  # as a file older than the field
+    # as a file older than these fields: the TD gradient into f was then always in full
+    before.save(tmp_path / "without_field", exclude=["default_policy_kwargs", "critic_encoder_grad_scale"])
     obs = np.random.RandomState(0).randn(4, 3).astype(np.float32)
     actions, _ = before.predict(obs, deterministic=True)
 
@@ -73,6 +74,7 @@ def test_each_model_keeps_the_policy_defaults_it_was_built_with(small_kwargs, tm
     for name in ("before", "without_field"):
         loaded = EPR.load(tmp_path / name)
         assert not loaded.policy.encoder_per_head
+        assert loaded.critic_encoder_grad_scale == (1.0 if name == "without_field" else before.critic_encoder_grad_scale)
         np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], actions)
     after = EPR("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs)
     assert after.policy.encoder_per_head and "encoder_per_head" not in after.policy_kwargs

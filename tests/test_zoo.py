@@ -51,6 +51,10 @@ def test_configs_cover_every_env_and_build(path):
         assert set(entry) - ZOO_KEYS <= constructor, (env_id, set(entry) - ZOO_KEYS - constructor)
         pomdp = "NoVel" in env_id or "-pomdp" in env_id
         assert entry.get("history_length", 1) == (4 if pomdp else 1), env_id
+        if path == CPU_CONFIG:  # EPR's defaults: "per-head f" without the bonus (stated), the paper's with it
+            bonus = entry.get("bonus_coef", 0.0) != 0.0
+            assert entry.get("critic_encoder_grad_scale") == (None if bonus else 0.1), env_id
+            assert "encoder_per_head" not in entry.get("policy_kwargs", ""), env_id  # the policy default applies
         expected_policy = "CnnPolicy" if env_id.endswith("Image-v4") or env_id.endswith("Image-v3") else None
         if "Pixels" in env_id:
             assert entry["policy"] == (expected_policy or "MultiInputPolicy"), env_id
@@ -83,6 +87,11 @@ def test_paper_config_is_table_5():
         assert net_arch["f"] == net_arch["g"] == [1024, 1024, 1024] and net_arch["qf"] == [1024]
         assert net_arch["pi"] == ([1024, 1024] if env_id.startswith("DMC") else [256, 256])
         assert entry.get("bonus_coef", 0.0) == (5.0 if env_id.startswith("DMC") else 0.0)
+        # the paper's critic: the full TD gradient into one f shared by the heads (EPR's default f per head is
+        # left out by the bonus, or turned off)
+        assert entry["critic_encoder_grad_scale"] == 1.0
+        per_head_default = entry.get("bonus_coef", 0.0) == 0.0
+        assert eval(entry["policy_kwargs"]).get("encoder_per_head", per_head_default) is False, env_id
 
 
 def test_register_and_sampler():
@@ -197,3 +206,17 @@ def test_two_workers_share_one_rdb_study(tmp_path):
 def test_bad_command():
     with pytest.raises(SystemExit, match="usage"):
         zoo.main(["fit", "--algo", "epr"])
+
+
+def test_exploration_arms_differ_only_in_beta():
+    """benchmarks.compare's "exploration" grid: EPR and "EPR (no bonus)" (bonus_coef 0) build the same critic."""
+    entry = yaml.safe_load((ROOT / "zoo_configs" / "benchmark" / "epr_exploration.yml").read_text())["DMC-pendulum-swingup-v0"]
+    kwargs = {k: v for k, v in entry.items() if k not in ZOO_KEYS} | {"buffer_size": 100}
+    policy_kwargs = eval(entry["policy_kwargs"])
+    models = [
+        EPR("MlpPolicy", "Pendulum-v1", policy_kwargs=policy_kwargs, **{**kwargs, "bonus_coef": beta}) for beta in (5.0, 0.0)
+    ]
+    assert [m.critic_encoder_grad_scale for m in models] == [1.0, 1.0]
+    assert [m.policy.encoder_per_head for m in models] == [False, False]
+    shapes = [[tuple(v.shape) for v in m.policy.state_dict().values()] for m in models]
+    assert shapes[0] == shapes[1]

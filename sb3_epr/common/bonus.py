@@ -233,11 +233,15 @@ class BonusState:
 
     :param n_features: n, the size of phi (a Sigma of another size is refused)
     :param elliptical_bonus: Sigma, if the model has one already (None: no bonus)
+    :param unsupported: why this model cannot take a Sigma (None: it can); :meth:`attach` then refuses one with
+        this message
     """
 
-    def __init__(self, n_features: int, elliptical_bonus: EllipticalBonus | None = None):
+    def __init__(self, n_features: int, elliptical_bonus: EllipticalBonus | None = None,
+                 unsupported: str | None = None):
         self.n_features = int(n_features)
         self.elliptical_bonus = elliptical_bonus
+        self.unsupported = unsupported
         self.beta = 0.0
         self.mode: BonusMode = "none"
         self.attached = False
@@ -251,6 +255,8 @@ class BonusState:
 
     def attach(self, bonus: EllipticalBonus | None, beta: float) -> None:
         """Install Sigma (None: keep the model's, unused when beta = 0) and beta for this run."""
+        if bonus is not None and self.unsupported is not None:
+            raise ValueError(self.unsupported)
         if bonus is not None and bonus.n_features != self.n_features:
             raise ValueError(f"The bonus has {bonus.n_features} features, the model's phi {self.n_features}")
         if bonus is not None:

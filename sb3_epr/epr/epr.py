@@ -62,9 +62,13 @@ from sb3_epr.epr.usage_checks import OnceWarnings, check_observations
 
 SelfEPR = TypeVar("SelfEPR", bound="EPR")
 
-# EPR's tuned policy defaults, given under the user's policy_kwargs (see the tuning page). Each model saves the ones
-# it was built with (``default_policy_kwargs``), so that a saved model keeps its architecture when these change.
-DEFAULT_POLICY_KWARGS: dict[str, Any] = {}
+# EPR's tuned configuration, "per-head f" (chosen on the tuning envs: see the tuning page): an f per critic head, a
+# policy default given under the user's policy_kwargs, and the TD gradient into f scaled by 0.1. Both apply without
+# the elliptical bonus (bonus_coef = 0), where they were tuned; with it the critic is the paper's (one f, whose phi
+# Sigma is built on, and the full TD gradient). Each model saves the policy defaults it was built with
+# (``default_policy_kwargs``) and its gradient scale, so that a saved model keeps them when these change.
+DEFAULT_POLICY_KWARGS: dict[str, Any] = {"encoder_per_head": True}
+DEFAULT_CRITIC_ENCODER_GRAD_SCALE = 0.1
 
 # The values of the attributes that a model file may not hold (older files): the behaviour before each existed
 _ABSENT_ATTRIBUTE_VALUES: dict[str, Any] = {
@@ -107,7 +111,9 @@ class EPR(OffPolicyAlgorithm):
     :param use_sde_at_warmup: Whether to use gSDE instead of uniform sampling during the warm up phase
     :param stats_window_size: Window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
-    :param policy_kwargs: additional arguments to be passed to the policy on creation (e.g. ``net_arch``)
+    :param policy_kwargs: additional arguments to be passed to the policy on creation (e.g. ``net_arch``), over
+        EPR's policy defaults (``encoder_per_head=True`` unless the bonus is on; ``encoder_per_head=False`` gives
+        the paper's shared f)
     :param verbose: Verbosity level: 0 for no output, 1 for info messages, 2 for debug messages
     :param seed: Seed for the pseudo random generators (it also fixes the random directions omega)
     :param device: Device (cpu, cuda, ...) on which the code should be run
@@ -148,8 +154,10 @@ class EPR(OffPolicyAlgorithm):
         phi's effective rank, the gradient norms into f, the twin heads' gap) as ``train/`` keys every this many
         gradient steps, on the last batch (0: never). It is read-only and leaves training unchanged
     :param critic_encoder_grad_scale: with ``critic_trains_encoder=True``, the factor in (0, 1] on the gradient
-        that the TD loss sends into f (1: the full joint gradient; the forward pass is unchanged). Eq. 18's
-        gradient is not scaled; a small factor keeps f mostly predictive when the TD gradient would dominate it
+        that the TD loss sends into f (1: the full joint gradient, as in the paper; the forward pass is unchanged).
+        Eq. 18's gradient is not scaled. None (default): 0.1 with ``bonus_coef = 0`` (with the default f per
+        critic head, the tuned configuration: it keeps f mostly predictive, where the TD gradient would otherwise
+        dominate it), 1.0 with the bonus
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -212,12 +220,14 @@ class EPR(OffPolicyAlgorithm):
         bonus_schedule: str = "constant",
         compile_update: bool | dict[str, Any] = False,
         diagnostics_interval: int = 500,
-        critic_encoder_grad_scale: float = 1.0,
+        critic_encoder_grad_scale: float | None = None,
     ):
         BonusSettings(  # checks every bonus argument before anything is built
             bonus_coef, bonus_ridge, bonus_refresh_interval, bonus_sigma_mode, bonus_decay, bonus_rebuild_samples,
             bonus_schedule,
         )
+        if critic_encoder_grad_scale is None:  # the tuned configuration without the bonus, the paper's with it
+            critic_encoder_grad_scale = DEFAULT_CRITIC_ENCODER_GRAD_SCALE if bonus_coef == 0.0 else 1.0
         check_arguments(
             history_length=history_length, embedding_dim=embedding_dim, n_random_features=n_random_features,
             buffer_size=buffer_size, batch_size=batch_size, representation_updates=representation_updates,
@@ -324,7 +334,14 @@ class EPR(OffPolicyAlgorithm):
         self._create_aliases()
         # Sigma = lambda_b I until a ConfidenceBonusCallback builds it (or load() fills in the saved one)
         sigma = EllipticalBonus(self.n_random_features, self.bonus_ridge, device=self.device) if self.bonus_coef else None
-        self.bonus_state = BonusState(self.n_random_features, sigma)
+        unsupported = None
+        if self.policy.encoder_per_head:
+            unsupported = (
+                "The elliptical bonus needs one phi shared by the critic heads (Sigma is built on it), and this model "
+                "has an f per critic head (EPR's default when bonus_coef = 0). Build the model with bonus_coef > 0 "
+                "(beta, for learn() and learn_offline()), or with policy_kwargs=dict(encoder_per_head=False)"
+            )
+        self.bonus_state = BonusState(self.n_random_features, sigma, unsupported)
         self._compiled_update = None  # rebuilt on the new modules at the next train() call
         self.model_lr_schedule = FloatSchedule(self.model_learning_rate)
         if self.target_entropy == "auto":

@@ -222,7 +222,8 @@ class EPRPolicy(BasePolicy):
         SimBa do) and in the critic heads (:class:`RandomFeatureCritic`); the actor is SAC's, unchanged
     :param encoder_per_head: give each of the ``n_critics`` heads its own f (:class:`EncoderPerHead`), each trained
         by its own eq. 18 and its head's TD loss; f~ and phi then have a head axis, ``(B, K, d)`` and ``(B, K, n)``.
-        By default the heads share f and phi (only w1, W3, w2 differ). Not with the elliptical bonus
+        False: the heads share f and phi (only w1, W3, w2 differ), as in the paper. The policy's own default is
+        False; ``EPR`` builds it with True (its tuned default) unless the elliptical bonus is on, which needs one phi
     """
 
     actor: HistoryActor
