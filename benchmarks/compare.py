@@ -222,10 +222,14 @@ def read_diagnostics(log_folder: str) -> list[dict[str, float]]:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
+def run_folder(log_folder: str, spec: dict[str, Any]) -> pathlib.Path:
+    """The folder where rl-zoo3 wrote one run's files (run id 1 of the run's own log folder)."""
+    return pathlib.Path(log_folder) / ALGOS[spec["algo"]].zoo_algo / f"{spec['env']}_1"
+
+
 def read_evaluations(log_folder: str, spec: dict[str, Any]) -> dict[str, Any]:
     """The learning curve that rl-zoo3's EvalCallback wrote (``evaluations.npz``) for one run."""
-    algo = ALGOS[spec["algo"]].zoo_algo
-    path = pathlib.Path(log_folder) / algo / f"{spec['env']}_1" / "evaluations.npz"
+    path = run_folder(log_folder, spec) / "evaluations.npz"
     data = np.load(path)
     returns = data["results"].mean(axis=1)
     return {"timesteps": [int(t) for t in data["timesteps"]], "mean_returns": [float(r) for r in returns]}
@@ -245,7 +249,7 @@ def evaluation_wall_times(log_folder: str, spec: dict[str, Any], timesteps: list
     :param started_at: ``time.time()`` when the run started (the Monitor's times count from its own creation)
     :param wall: the run's wall time
     """
-    path = pathlib.Path(log_folder) / ALGOS[spec["algo"]].zoo_algo / f"{spec['env']}_1" / "0.monitor.csv"
+    path = run_folder(log_folder, spec) / "0.monitor.csv"
     if not path.exists():
         return None
     with path.open() as file:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from sb3_epr.common.atomic_files import atomic_write
+from sb3_epr.epr.epr import PAPER_CRITIC_ENCODER_GRAD_SCALE
 
 FINAL_EVALS = 4  # the paper scores a run by the mean of its last 4 evaluations
 
@@ -41,7 +42,7 @@ def paper_critic(**kwargs: Any) -> dict[str, Any]:
     :param kwargs: EPR's other keyword arguments (``policy_kwargs`` is copied, not changed)
     """
     policy_kwargs = {**kwargs.pop("policy_kwargs", {}), "encoder_per_head": False}
-    return {"critic_encoder_grad_scale": 1.0, **kwargs, "policy_kwargs": policy_kwargs}
+    return {"critic_encoder_grad_scale": PAPER_CRITIC_ENCODER_GRAD_SCALE, **kwargs, "policy_kwargs": policy_kwargs}
 
 
 @dataclass(frozen=True)

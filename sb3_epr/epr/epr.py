@@ -69,11 +69,12 @@ SelfEPR = TypeVar("SelfEPR", bound="EPR")
 # (``default_policy_kwargs``) and its gradient scale, so that a saved model keeps them when these change.
 DEFAULT_POLICY_KWARGS: dict[str, Any] = {"encoder_per_head": True}
 DEFAULT_CRITIC_ENCODER_GRAD_SCALE = 0.1
+PAPER_CRITIC_ENCODER_GRAD_SCALE = 1.0  # the paper's joint training: the full TD gradient into f
 
 # The values of the attributes that a model file may not hold (older files): the behaviour before each existed
 _ABSENT_ATTRIBUTE_VALUES: dict[str, Any] = {
     "diagnostics_interval": 500,
-    "critic_encoder_grad_scale": 1.0,
+    "critic_encoder_grad_scale": PAPER_CRITIC_ENCODER_GRAD_SCALE,
     "default_policy_kwargs": {},
 }
 
@@ -227,7 +228,8 @@ class EPR(OffPolicyAlgorithm):
             bonus_schedule,
         )
         if critic_encoder_grad_scale is None:  # the tuned configuration without the bonus, the paper's with it
-            critic_encoder_grad_scale = DEFAULT_CRITIC_ENCODER_GRAD_SCALE if bonus_coef == 0.0 else 1.0
+            tuned = bonus_coef == 0.0
+            critic_encoder_grad_scale = DEFAULT_CRITIC_ENCODER_GRAD_SCALE if tuned else PAPER_CRITIC_ENCODER_GRAD_SCALE
         check_arguments(
             history_length=history_length, embedding_dim=embedding_dim, n_random_features=n_random_features,
             buffer_size=buffer_size, batch_size=batch_size, representation_updates=representation_updates,
