@@ -17,15 +17,16 @@ against the machine's matmul rate at the same shapes, and replay-buffer bytes pe
 3. Buffer bytes per stored step for L = 1 and L = 8, against SB3's ReplayBuffer (Pendulum-v1 and HalfCheetah-v5
    spaces).
 
-EPR is measured with the paper's critic (``benchmarks.protocol.paper_critic``: one f shared by the heads); EPR's
-default f per head runs two copies of f, at about 1.4 times the wall time at the CPU defaults.
+EPR is measured with the paper's critic (``benchmarks.protocol.paper_critic``: one f shared by the heads), except
+in the whole loop of ``--compile``, which also runs EPR's default f per head (two copies of f).
 
 ``--compile`` measures ``EPR(compile_update=True)`` instead (writes benchmarks/results/speed_compile.json):
 updates/s compiled and eager at the defaults and at the paper's sizes (interleaved round by round, with the
 fraction of the matmul rate at the paper's sizes), the compile time (the first compiled train(1) call minus one
 eager update) and the break-even number of updates (compile time / time saved per update), and the whole loop
 (``learn()``, each algorithm's defaults, Pendulum-v1) of EPR compiled against SB3 SAC eager and SAC with its
-networks compiled (``nn.Module.compile``; SB3's train() is not written to be captured whole).
+networks compiled (``nn.Module.compile``; SB3's train() is not written to be captured whole). The whole loop also
+runs EPR's default critic (an f per head), compiled and eager, next to the paper's critic.
 """
 
 import argparse
@@ -240,11 +241,14 @@ def _compile_sac_networks(sac: SAC) -> SAC:
 def whole_loop(device: str, rounds: int, steps: int, with_sac_compiled: bool) -> dict[str, Any]:
     """
     Env steps/s of ``learn()`` at each algorithm's defaults on Pendulum-v1 (one update per step), after the
-    warm-up (and the compile), interleaved round by round.
+    warm-up (and the compile), interleaved round by round. EPR runs with the paper's critic (``epr_*``) and with
+    its default critic, an f per head (``epr_per_head_*``).
     """
     models: dict[str, BaseAlgorithm] = {
         "epr_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True, **paper_critic()),
         "epr_eager": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, **paper_critic()),
+        "epr_per_head_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True),
+        "epr_per_head_eager": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device),
         "sac_eager": SAC("MlpPolicy", "Pendulum-v1", seed=0, device=device),
     }
     if with_sac_compiled:
@@ -267,10 +271,11 @@ def whole_loop(device: str, rounds: int, steps: int, with_sac_compiled: bool) ->
         "steps_per_s": {name: statistics.median(values) for name, values in rates.items()},
         "steps_per_s_rounds": rates,
     }
-    for other in [name for name in models if name != "epr_compiled"]:
-        per_round = [c / o for c, o in zip(rates["epr_compiled"], rates[other], strict=True)]
-        result[f"epr_compiled_over_{other}"] = statistics.median(per_round)
-        result[f"epr_compiled_over_{other}_rounds"] = per_round
+    for compiled in ("epr_compiled", "epr_per_head_compiled"):
+        for other in [name for name in models if name != compiled]:
+            per_round = [c / o for c, o in zip(rates[compiled], rates[other], strict=True)]
+            result[f"{compiled}_over_{other}"] = statistics.median(per_round)
+            result[f"{compiled}_over_{other}_rounds"] = per_round
     return result
 
 
@@ -289,12 +294,14 @@ def compile_main(args: argparse.Namespace) -> None:
         "inductor_cache_dir": os.environ.get("TORCHINDUCTOR_CACHE_DIR", "default (may be warm)"),
         "command": " ".join(sys.argv),
     }
-    equal = compiled_updates(args.device, args.rounds, args.updates, {}, "defaults (f, g 256x2, d=64, n=256)")
-    equal.pop("models")
-    result["updates_equal_widths"] = equal
-    print(f"\nEPR updates/s at the defaults: eager {equal['eager_updates_per_s']:.1f}, compiled "
-          f"{equal['compiled_updates_per_s']:.1f}, ratio {equal['ratio_median']:.3f} {[round(r, 3) for r in equal['ratios']]}")
-    print(f"compile {equal['compile_seconds']:.1f} s, break-even {equal['break_even_updates']:.0f} updates", flush=True)
+    if not args.skip_updates:
+        equal = compiled_updates(args.device, args.rounds, args.updates, {}, "defaults (f, g 256x2, d=64, n=256)")
+        equal.pop("models")
+        result["updates_equal_widths"] = equal
+        print(f"\nEPR updates/s at the defaults: eager {equal['eager_updates_per_s']:.1f}, compiled "
+              f"{equal['compiled_updates_per_s']:.1f}, ratio {equal['ratio_median']:.3f} "
+              f"{[round(r, 3) for r in equal['ratios']]}")
+        print(f"compile {equal['compile_seconds']:.1f} s, break-even {equal['break_even_updates']:.0f} updates", flush=True)
     if not args.skip_paper:
         paper = compiled_updates(args.device, args.repeats, args.paper_updates, PAPER_EPR, "paper (f, g 1024x3, n=1024)")
         eager, compiled = paper.pop("models")
@@ -312,7 +319,7 @@ def compile_main(args: argparse.Namespace) -> None:
         result["whole_loop_defaults"] = loop
         rates = {k: round(v, 1) for k, v in loop["steps_per_s"].items()}
         print("\nWhole loop (learn(), defaults, Pendulum-v1), env steps/s:", rates)
-        print({k: round(v, 3) for k, v in loop.items() if k.startswith("epr_compiled_over") and not k.endswith("rounds")})
+        print({k: round(v, 3) for k, v in loop.items() if "_compiled_over_" in k and not k.endswith("rounds")})
     result["load_average_at_end"] = os.getloadavg()
     write_json(args.compile_out, result)
     print(f"\nwrote {args.compile_out}")
@@ -326,6 +333,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-paper", action="store_true")
     parser.add_argument("--compile", action="store_true", help="only the compile_update measurements")
+    parser.add_argument("--skip-updates", action="store_true", help="with --compile: no updates/s at the defaults")
     parser.add_argument("--skip-loop", action="store_true", help="with --compile: no whole-loop measurement")
     parser.add_argument("--skip-sac-compiled", action="store_true", help="with --compile: no SAC with compiled networks")
     parser.add_argument("--loop-steps", type=int, default=300, help="with --compile: env steps per whole-loop round")
