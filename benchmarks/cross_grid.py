@@ -99,6 +99,14 @@ def row_scores(runs: list[RunResult], final_evals: int) -> dict[str, np.ndarray]
     return {env_id: np.array([score for _, score in sorted(pairs)]) for env_id, pairs in scores.items()}
 
 
+def seeds_on_every_env(runs: list[RunResult]) -> list[int]:
+    """The seeds that the row has run on each of its envs (all of them, once every run of a grid has landed)."""
+    per_env: dict[str, set[int]] = {}
+    for run in runs:
+        per_env.setdefault(run.env, set()).add(run.seed)
+    return sorted(set.intersection(*per_env.values())) if per_env else []
+
+
 def time_to_score(run: RunResult, target: float, final_evals: int) -> float | None:
     """
     Wall seconds from the run's start until its trailing score (the mean of its last ``final_evals`` evaluations
@@ -157,7 +165,8 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
     :param final_evals: evaluations averaged into a run's score
     :param reps: bootstrap replications
     :return: ``envs``, ``per_env`` (env -> label -> iqm, ci, seeds), ``probability_of_improvement`` (label -> P(first
-        row > that row)), ``iqm_ratio`` (label -> env -> the first row's IQM over that row's, None unless both are
+        row > that row)), ``probability_seeds`` (label -> the seeds that the probability used: those the row has on
+        every env), ``iqm_ratio`` (label -> env -> the first row's IQM over that row's, None unless both are
         positive), ``steps_per_second``, ``scores``
     """
     settings = check_shared_settings(rows)
@@ -173,7 +182,15 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
         }
 
     first = next(iter(rows))
-    probability = improvement_intervals(scores, first, envs, reps)
+    # rliable's probability of improvement takes one (seeds x envs) matrix per row: while a grid is landing, a row
+    # counts there only with the seeds it has on every env (the IQM cells use every landed seed)
+    balanced_seeds = {label: seeds_on_every_env(runs) for label, runs in rows.items()}
+    balanced = {
+        label: row_scores([run for run in runs if run.seed in balanced_seeds[label]], final_evals)
+        for label, runs in rows.items()
+        if balanced_seeds[label]
+    }
+    probability = improvement_intervals(balanced, first, envs, reps) if first in balanced else {}
     # a ratio of returns means something only where both are positive (None otherwise)
     ratios = {
         label: {
@@ -194,6 +211,7 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
         "envs": envs,
         "per_env": per_env,
         "probability_of_improvement": probability,
+        "probability_seeds": balanced_seeds,
         "iqm_ratio": ratios,
         "steps_per_second": steps_per_second,
         "time_to_score": times_to_scores(rows, per_env, final_evals),
@@ -207,19 +225,31 @@ def markdown(summary: dict[str, Any], header: str) -> str:
     rows = []
     for label in summary["scores"]:
         cells = [summary["per_env"][env_id].get(label) for env_id in envs]
-        seeds = sorted({seed for cell in cells if cell is not None for seed in cell["seeds"]})
+        seed_lists = {env_id: cell["seeds"] for env_id, cell in zip(envs, cells, strict=True) if cell is not None}
+        if len({tuple(seeds) for seeds in seed_lists.values()}) == 1:
+            seeds_text = ", ".join(map(str, next(iter(seed_lists.values()))))
+        else:  # a grid still landing: the seeds of each env
+            seeds_text = "; ".join(f"{env_id}: {', '.join(map(str, seeds))}" for env_id, seeds in seed_lists.items())
         ratio = summary["iqm_ratio"].get(label)
         ratio_text = "—" if ratio is None else "; ".join("n/a (IQM ≤ 0)" if v is None else f"{v:.2f}x" for v in ratio.values())
         speed = summary["steps_per_second"].get(label)
         rows.append([
             label,
             *map(interval_text, cells),
-            ", ".join(map(str, seeds)),
+            seeds_text,
             interval_text(summary["probability_of_improvement"].get(label), 2),
             ratio_text,
             "—" if speed is None else f"{speed:.1f}",
         ])  # fmt: skip
     columns = ["row", *envs, "seeds", f"P({first} > row)", f"{first} ÷ row (IQM)", "env steps/s"]
+    uneven = {
+        label: seeds
+        for label, seeds in summary["probability_seeds"].items()
+        if any(cell.get(label) is not None and cell[label]["seeds"] != seeds for cell in summary["per_env"].values())
+    }
+    if uneven:
+        used = "; ".join(f"{label}: {', '.join(map(str, seeds)) or 'none'}" for label, seeds in uneven.items())
+        header += f" Not every seed has landed on every env: the P column counts a row's seeds on every env only ({used})."
     return markdown_table(header, columns, rows)
 
 

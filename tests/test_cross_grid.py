@@ -105,3 +105,24 @@ def test_wall_time_to_each_rows_score(tmp_path):
     older = cross_grid.summarize({"SAC": cross_grid.load_row("SAC", str(tmp_path / "sac" / "runs" / "*.json")),
                                   "EPR": cross_grid.load_row("EPR", str(tmp_path / "epr" / "runs" / "*.json"))})
     assert older["time_to_score"] == {}
+
+
+def test_grid_still_landing(tmp_path):
+    """Seeds missing on one env: the IQM cells use every landed seed; P uses the seeds the row has on every env."""
+    for seed in range(4):
+        write_run(tmp_path / "epr", "epr", seed, [0.0, 100.0 if seed < 2 else -100.0], env="A-v0")
+        write_run(tmp_path / "sac", "sac", seed, [0.0, 0.0], env="A-v0")
+        write_run(tmp_path / "sac", "sac", seed, [0.0, 0.0], env="B-v0")
+    for seed in range(2):  # env B: only seeds 0 and 1 of the first row have landed
+        write_run(tmp_path / "epr", "epr", seed, [0.0, 100.0], env="B-v0")
+    report = cross_grid.main(["--row", "EPR", str(tmp_path / "epr" / "runs" / "*.json"),
+                              "--row", "SAC", str(tmp_path / "sac" / "runs" / "*.json"),
+                              "--final-evals", "1", "--reps", "100", "--out", str(tmp_path / "out")])
+    summary = report["summary"]
+    assert summary["per_env"]["A-v0"]["EPR"]["seeds"] == [0, 1, 2, 3]
+    assert summary["probability_seeds"] == {"EPR": [0, 1], "SAC": [0, 1, 2, 3]}
+    # with seeds 2 and 3 of env A (below every SAC seed) it would be 0.75; seeds 0 and 1 beat every SAC seed
+    assert summary["probability_of_improvement"]["SAC"]["value"] == pytest.approx(1.0)
+    table = (tmp_path / "out" / "cross_grid.md").read_text()
+    assert "| A-v0: 0, 1, 2, 3; B-v0: 0, 1 |" in table and "(EPR: 0, 1)" in table
+    assert "| 0, 1, 2, 3 |" in table  # a row with every seed on every env lists them once
