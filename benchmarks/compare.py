@@ -464,7 +464,10 @@ def summarize(
             }
             aggregate_summary[label]["n_envs"] = int(matrix.shape[1])
 
-    labelled = {ALGOS[algo].label: cells for algo, cells in scores.items()}
+    labelled = {
+        ALGOS[algo].label: {e: dict(zip(seeds, cell.tolist(), strict=True)) for e, cell in cells.items()}
+        for algo, cells in scores.items()
+    }
     poi = {} if "epr" not in scores else improvement_intervals(labelled, ALGOS["epr"].label, envs, reps)
     poi = {f"{ALGOS['epr'].label},{label}": value for label, value in poi.items()}
 

@@ -91,20 +91,12 @@ def check_shared_settings(rows: dict[str, list[RunResult]]) -> dict[str, Any]:
     return reference
 
 
-def row_scores(runs: list[RunResult], final_evals: int) -> dict[str, np.ndarray]:
-    """Env id -> the scores of the row's runs on it (one per seed, in seed order)."""
-    scores: dict[str, list[tuple[int, float]]] = {}
-    for run in runs:
-        scores.setdefault(run.env, []).append((run.seed, final_score(run.mean_returns, final_evals)))
-    return {env_id: np.array([score for _, score in sorted(pairs)]) for env_id, pairs in scores.items()}
-
-
-def seeds_on_every_env(runs: list[RunResult]) -> list[int]:
-    """The seeds that the row has run on each of its envs (all of them, once every run of a grid has landed)."""
-    per_env: dict[str, set[int]] = {}
-    for run in runs:
-        per_env.setdefault(run.env, set()).add(run.seed)
-    return sorted(set.intersection(*per_env.values())) if per_env else []
+def row_scores(runs: list[RunResult], final_evals: int) -> dict[str, dict[int, float]]:
+    """Env id -> seed -> the score of the row's run with that seed on the env (seeds in order)."""
+    scores: dict[str, dict[int, float]] = {}
+    for run in sorted(runs, key=lambda r: r.seed):
+        scores.setdefault(run.env, {})[run.seed] = final_score(run.mean_returns, final_evals)
+    return scores
 
 
 def time_to_score(run: RunResult, target: float, final_evals: int) -> float | None:
@@ -165,8 +157,8 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
     :param final_evals: evaluations averaged into a run's score
     :param reps: bootstrap replications
     :return: ``envs``, ``per_env`` (env -> label -> iqm, ci, seeds), ``probability_of_improvement`` (label -> P(first
-        row > that row)), ``probability_seeds`` (label -> the seeds that the probability used: those the row has on
-        every env), ``iqm_ratio`` (label -> env -> the first row's IQM over that row's, None unless both are
+        row > that row, and the seeds each side used: while a grid is landing, those it has on every env),
+        ``iqm_ratio`` (label -> env -> the first row's IQM over that row's, None unless both are
         positive), ``steps_per_second``, ``scores``
     """
     settings = check_shared_settings(rows)
@@ -176,21 +168,11 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
     per_env: dict[str, dict[str, Any]] = {}
     for env_id in envs:
         cells = {label: s[env_id] for label, s in scores.items() if env_id in s}
-        per_env[env_id] = {
-            label: {**interval, "seeds": sorted(run.seed for run in rows[label] if run.env == env_id)}
-            for label, interval in iqm_intervals(cells, reps).items()
-        }
+        intervals = iqm_intervals({label: np.array(list(cell.values())) for label, cell in cells.items()}, reps)
+        per_env[env_id] = {label: {**interval, "seeds": list(cells[label])} for label, interval in intervals.items()}
 
     first = next(iter(rows))
-    # rliable's probability of improvement takes one (seeds x envs) matrix per row: while a grid is landing, a row
-    # counts there only with the seeds it has on every env (the IQM cells use every landed seed)
-    balanced_seeds = {label: seeds_on_every_env(runs) for label, runs in rows.items()}
-    balanced = {
-        label: row_scores([run for run in runs if run.seed in balanced_seeds[label]], final_evals)
-        for label, runs in rows.items()
-        if balanced_seeds[label]
-    }
-    probability = improvement_intervals(balanced, first, envs, reps) if first in balanced else {}
+    probability = improvement_intervals(scores, first, envs, reps)
     # a ratio of returns means something only where both are positive (None otherwise)
     ratios = {
         label: {
@@ -211,11 +193,10 @@ def summarize(rows: dict[str, list[RunResult]], final_evals: int = FINAL_EVALS, 
         "envs": envs,
         "per_env": per_env,
         "probability_of_improvement": probability,
-        "probability_seeds": balanced_seeds,
         "iqm_ratio": ratios,
         "steps_per_second": steps_per_second,
         "time_to_score": times_to_scores(rows, per_env, final_evals),
-        "scores": {label: {e: s.tolist() for e, s in cells.items()} for label, cells in scores.items()},
+        "scores": {label: {e: list(s.values()) for e, s in cells.items()} for label, cells in scores.items()},
     }
 
 
@@ -242,13 +223,13 @@ def markdown(summary: dict[str, Any], header: str) -> str:
             "—" if speed is None else f"{speed:.1f}",
         ])  # fmt: skip
     columns = ["row", *envs, "seeds", f"P({first} > row)", f"{first} ÷ row (IQM)", "env steps/s"]
-    uneven = {
-        label: seeds
-        for label, seeds in summary["probability_seeds"].items()
-        if any(cell.get(label) is not None and cell[label]["seeds"] != seeds for cell in summary["per_env"].values())
-    }
+    uneven = {}  # the sides of P whose seeds are fewer than those of their IQM cells
+    for estimate in summary["probability_of_improvement"].values():
+        for side, seeds in estimate["seeds"].items():
+            if any(cell.get(side) is not None and cell[side]["seeds"] != seeds for cell in summary["per_env"].values()):
+                uneven.setdefault(side, seeds)
     if uneven:
-        used = "; ".join(f"{label}: {', '.join(map(str, seeds)) or 'none'}" for label, seeds in uneven.items())
+        used = "; ".join(f"{label}: {', '.join(map(str, seeds))}" for label, seeds in uneven.items())
         header += f" Not every seed has landed on every env: the P column counts a row's seeds on every env only ({used})."
     return markdown_table(header, columns, rows)
 

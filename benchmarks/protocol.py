@@ -368,27 +368,46 @@ def iqm_intervals(cells: dict[str, np.ndarray], reps: int) -> dict[str, dict[str
 
 
 def improvement_intervals(
-    scores: dict[str, dict[str, np.ndarray]], first: str, envs: list[str], reps: int
+    scores: dict[str, dict[str, dict[int, float]]], first: str, envs: list[str], reps: int
 ) -> dict[str, dict[str, Any]]:
     """
     rliable's probability of improvement of ``first`` over each other label, on the envs they share, with its 95%
     stratified bootstrap CI (:func:`interval_estimates`).
 
-    :param scores: label -> env -> the scores of the label's runs on it, one per seed
+    rliable takes one (seeds x envs) matrix per label, so each side of a pair counts only the seeds it has on every
+    shared env: while a grid is still landing, a seed that is missing on one env is left out of the pair (every
+    seed counts once the grid is complete).
+
+    :param scores: label -> env -> seed -> the score of the label's run with that seed on the env
     :param first: the label compared with the others
     :param envs: the envs, in order
     :param reps: bootstrap replications
-    :return: label -> ``{"value": P(first > label), "ci": [low, high]}`` (labels that share no env are left out)
+    :return: label -> ``{"value": P(first > label), "ci": [low, high], "seeds": {first: [...], label: [...]}}``, the
+        seeds each side used (labels that share no env, or no seed on every shared env, are left out)
     """
-    pairs = {}
+
+    def on_every_env(cells: dict[str, dict[int, float]], shared: list[str]) -> list[int]:
+        return sorted(set.intersection(*(set(cells[e]) for e in shared)))
+
+    pairs, used = {}, {}
     for label, cells in scores.items():
         shared = [e for e in envs if e in cells and e in scores[first]]
-        if label != first and shared:
-            pairs[label] = (np.stack([scores[first][e] for e in shared], 1), np.stack([cells[e] for e in shared], 1))
+        if label == first or not shared:
+            continue
+        seeds_x, seeds_y = on_every_env(scores[first], shared), on_every_env(cells, shared)
+        if seeds_x and seeds_y:
+            pairs[label] = (
+                np.array([[scores[first][e][seed] for e in shared] for seed in seeds_x]),
+                np.array([[cells[e][seed] for e in shared] for seed in seeds_y]),
+            )
+            used[label] = {first: seeds_x, label: seeds_y}
     if not pairs:
         return {}
     point, interval = interval_estimates(pairs, improvement_probability, reps)
-    return {label: {"value": float(point[label]), "ci": [float(v) for v in interval[label][:, 0]]} for label in pairs}
+    return {
+        label: {"value": float(point[label]), "ci": [float(v) for v in interval[label][:, 0]], "seeds": used[label]}
+        for label in pairs
+    }
 
 
 def interval_text(estimate: dict[str, Any] | None, digits: int = 1) -> str:

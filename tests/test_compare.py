@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from benchmarks import compare
-from benchmarks.protocol import RunResult, final_score, improvement_probability, iqm
+from benchmarks.protocol import RunResult, final_score, improvement_intervals, improvement_probability, iqm
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -84,6 +84,21 @@ def test_numpy_statistics_match_rliable():
     curves = rng.normal(size=(5, 1, 11))  # (runs, tasks, evaluations): the IQM at every evaluation in one call
     expected = [metrics.aggregate_iqm(curves[..., t]) for t in range(11)]
     np.testing.assert_allclose(iqm(curves.reshape(-1, 11), axis=0), expected)
+
+
+def test_improvement_intervals_use_the_seeds_each_side_has_on_every_shared_env():
+    """While a grid lands, a seed missing on one env is left out of P on both envs, for either side of a pair."""
+    scores = {
+        "EPR": {"A": {0: 5.0, 1: 5.0, 2: -5.0}, "B": {0: 5.0, 1: 5.0}},  # seed 2 has not landed on B
+        "SAC": {"A": {0: 0.0, 3: 0.0}, "B": {0: 0.0, 3: 0.0}, "C": {0: 9.0}},  # C is not EPR's: not compared there
+        "Peer": {"C": {0: 1.0}},  # shares no env with EPR
+    }
+    result = improvement_intervals(scores, "EPR", ["A", "B", "C"], reps=50)
+    assert set(result) == {"SAC"}
+    assert result["SAC"]["seeds"] == {"EPR": [0, 1], "SAC": [0, 3]}
+    # seeds 0 and 1 of EPR beat every SAC seed on both envs; with seed 2 on env A it would be below 1
+    assert result["SAC"]["value"] == pytest.approx(improvement_probability(np.full((2, 2), 5.0), np.zeros((2, 2))))
+    assert result["SAC"]["value"] == pytest.approx(1.0)
 
 
 def test_docs_page_blocks_are_replaced_one_at_a_time(tmp_path):

@@ -120,7 +120,7 @@ def test_grid_still_landing(tmp_path):
                               "--final-evals", "1", "--reps", "100", "--out", str(tmp_path / "out")])
     summary = report["summary"]
     assert summary["per_env"]["A-v0"]["EPR"]["seeds"] == [0, 1, 2, 3]
-    assert summary["probability_seeds"] == {"EPR": [0, 1], "SAC": [0, 1, 2, 3]}
+    assert summary["probability_of_improvement"]["SAC"]["seeds"] == {"EPR": [0, 1], "SAC": [0, 1, 2, 3]}
     # with seeds 2 and 3 of env A (below every SAC seed) it would be 0.75; seeds 0 and 1 beat every SAC seed
     assert summary["probability_of_improvement"]["SAC"]["value"] == pytest.approx(1.0)
     table = (tmp_path / "out" / "cross_grid.md").read_text()
