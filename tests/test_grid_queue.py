@@ -95,3 +95,18 @@ def test_queue_refuses_a_target_that_is_not_a_checkout(tmp_path):
     jobs.write_text("grid sac Pendulum-v1 0\n")
     with pytest.raises(ValueError, match="is not a git checkout"):
         grid_queue.main(["--jobs", str(jobs), "--commit-to", str(tmp_path)])
+
+
+def test_stored_job_files_name_known_algorithms_and_envs():
+    """A typo in a stored queue would show only when its run starts, hours into a grid: each line is checked here."""
+    import gymnasium as gym
+
+    import sb3_epr  # noqa: F401  (registers the masked-velocity envs)
+    from benchmarks import compare
+
+    files = sorted((ROOT / "benchmarks" / "queues").glob("*.txt"))
+    assert files
+    for path in files:
+        for job in grid_queue.read_jobs(path):
+            assert job.algo in compare.ALGOS, (path.name, job.algo)
+            assert job.env in gym.registry, (path.name, job.env)
