@@ -124,20 +124,17 @@ def log(message: str) -> None:
     print(f"{datetime.now(timezone.utc):%Y-%m-%dT%H:%M:%S} {message}", flush=True)
 
 
-def work(jobs: list[Job], checkout: pathlib.Path, claims: pathlib.Path, logs: pathlib.Path | None = None,
-         message_prefix: str = "") -> list[str]:
+def work(jobs: list[Job], checkout: pathlib.Path, claims: pathlib.Path, message_prefix: str = "") -> list[str]:
     """
     Run the queue's jobs in order, skipping those already committed or claimed, until none is left.
 
     :param jobs: the queue
     :param checkout: the checkout that receives and commits the run files
-    :param claims: the folder of claims, shared by the workers
-    :param logs: a folder for each run's output (default: ``claims``)
+    :param claims: the folder of claims, shared by the workers; each run's output goes there too
     :param message_prefix: put before each commit message
     :return: the names of the runs this worker committed
     """
     claims.mkdir(parents=True, exist_ok=True)
-    logs = logs or claims
     done = []
     for job in jobs:
         claim = claims / f"{job.out}__{job.name}"
@@ -146,7 +143,7 @@ def work(jobs: list[Job], checkout: pathlib.Path, claims: pathlib.Path, logs: pa
         if not take_claim(claim):
             continue
         log(f"start {job.name} ({job.out})")
-        with open(logs / f"{job.out}__{job.name}.log", "w") as output:
+        with open(claims / f"{job.out}__{job.name}.log", "w") as output:
             code = subprocess.run(compare_command(job), stdout=output, stderr=subprocess.STDOUT).returncode
         if code == 0 and job.run_file.exists():
             commit_run(job, job.run_file, checkout, claims / "commit.lock", message_prefix)
@@ -154,7 +151,7 @@ def work(jobs: list[Job], checkout: pathlib.Path, claims: pathlib.Path, logs: pa
             log(f"committed {job.name} ({job.out})")
         else:
             shutil.rmtree(claim)  # the next start of the queue tries it again
-            log(f"FAILED {job.name} ({job.out}): exit code {code}, see {logs / f'{job.out}__{job.name}.log'}")
+            log(f"FAILED {job.name} ({job.out}): exit code {code}, see {claims / f'{job.out}__{job.name}.log'}")
     return done
 
 
