@@ -1,0 +1,188 @@
+"""
+Apply a tuning round's rule to its stored runs: which configuration wins, and by how much.
+
+A tuning round fixes its rule before its runs (``docs/guide/tuning.md``). This script applies that rule to the run
+files (nothing is trained), so that the choice is a script's output and not a reading of tables:
+
+- each candidate's **score** on an env is the IQM over seeds of its runs' scores (the mean of their last
+  ``--final-evals`` evaluations), divided by the IQM of the baseline's runs there; its **worst seed** is its lowest
+  run score divided the same way;
+- the candidate with the highest mean score over the envs wins; every candidate within ``--tie`` (relative) of the
+  best is tied with it, and among tied candidates the higher mean worst seed wins;
+- the ``--incumbent`` (the current default) stays unless another candidate wins outright: it is ranked first among
+  exact ties.
+
+The envs are those on which the baseline and every candidate have runs; a candidate missing an env is refused.
+Until every candidate has every seed of ``--seeds`` on every env, the verdict is marked provisional.
+
+Example (the second tuning round)::
+
+    python -m benchmarks.choose \\
+        --baseline SAC+history "benchmarks/results/final19_sac_history/runs/sac_history__HopperNoVel-v5__*.json" \\
+        --candidate "TD x 0.1" "benchmarks/results/round2_td0.1/runs/epr__HopperNoVel-v5__*.json" \\
+        --candidate "TD x 1.0" "benchmarks/results/round2_td1.0/runs/epr__HopperNoVel-v5__*.json" \\
+        --incumbent "TD x 0.1" --seeds 0 1 2 3 4 --out benchmarks/results/choose_round2
+"""
+
+import argparse
+import shlex
+import sys
+from typing import Any
+
+import numpy as np
+
+from benchmarks.compare import update_readme
+from benchmarks.cross_grid import check_shared_settings, load_row, row_scores
+from benchmarks.protocol import FINAL_EVALS, RunResult, arguments, iqm, markdown_table, write_json, write_text
+
+TIE = 0.05  # candidates whose mean score is within 5 % of the best are tied
+
+
+def normalised(candidate: dict[str, dict[int, float]], baseline: dict[str, dict[int, float]]) -> dict[str, Any]:
+    """
+    One candidate's numbers: per env its IQM, the baseline's IQM, the ratio and the worst seed's ratio; their means.
+
+    :param candidate: env -> seed -> the candidate's run score
+    :param baseline: env -> seed -> the baseline's run score
+    :raises ValueError: when the baseline's IQM on an env is not positive (a ratio of returns means nothing then)
+    """
+    per_env = {}
+    for env_id, seeds in candidate.items():
+        reference = float(iqm(np.array(list(baseline[env_id].values()))))
+        if reference <= 0:
+            raise ValueError(f"the baseline's IQM on {env_id} is {reference:.1f}: scores are divided by it, so it must be > 0")
+        value = float(iqm(np.array(list(seeds.values()))))
+        per_env[env_id] = {
+            "iqm": value,
+            "baseline_iqm": reference,
+            "ratio": value / reference,
+            "worst_seed": min(seeds.values()),
+            "worst_ratio": min(seeds.values()) / reference,
+            "seeds": list(seeds),
+        }
+    return {
+        "per_env": per_env,
+        "score": float(np.mean([cell["ratio"] for cell in per_env.values()])),
+        "worst": float(np.mean([cell["worst_ratio"] for cell in per_env.values()])),
+    }
+
+
+def choose(baseline: dict[str, dict[int, float]], candidates: dict[str, dict[str, dict[int, float]]],
+           incumbent: str, tie: float = TIE, seeds: list[int] | None = None) -> dict[str, Any]:
+    """
+    The rule applied to run scores.
+
+    :param baseline: env -> seed -> score of the baseline (SAC+history)
+    :param candidates: label -> env -> seed -> score
+    :param incumbent: the label of the current default, ranked first among exact ties
+    :param tie: the relative band of the mean score inside which candidates are tied
+    :param seeds: the seeds every candidate must have on every env for the verdict to be final
+    :return: ``envs``, ``candidates`` (label -> :func:`normalised`), ``ranking`` (labels, the winner first),
+        ``tied`` (the labels tied with the best score), ``winner``, ``complete``, ``missing`` (label -> env -> seeds)
+    :raises ValueError: on an unknown incumbent, a negative tie band, or a candidate without runs on an env
+    """
+    if incumbent not in candidates:
+        raise ValueError(f"the incumbent {incumbent!r} is not a candidate (candidates: {list(candidates)})")
+    if not 0 <= tie < 1:
+        raise ValueError(f"tie must be in [0, 1), got {tie}")
+    envs = sorted(set(baseline).intersection(*(set(cells) for cells in candidates.values())))
+    for label, cells in candidates.items():
+        absent = sorted(set(baseline).union(*(set(c) for c in candidates.values())) - set(cells))
+        if absent:
+            raise ValueError(f"candidate {label!r} has no runs on {absent}: every candidate runs on every env")
+    if not envs:
+        raise ValueError("the baseline and the candidates share no env")
+    numbers = {label: normalised({e: cells[e] for e in envs}, baseline) for label, cells in candidates.items()}
+    best = max(n["score"] for n in numbers.values())
+    # a candidate is tied when its score is at least (1 - tie) of the best (scores can be negative: use the gap)
+    tied = [label for label, n in numbers.items() if best - n["score"] <= tie * abs(best)]
+    order = sorted(
+        numbers,
+        key=lambda label: (label not in tied, -numbers[label]["worst"] if label in tied else -numbers[label]["score"],
+                           label != incumbent),
+    )
+    missing = {}
+    for label, cells in candidates.items():
+        gaps = {e: sorted(set(seeds) - set(cells[e])) for e in envs} if seeds else {}
+        gaps = {e: s for e, s in gaps.items() if s}
+        if gaps:
+            missing[label] = gaps
+    return {
+        "envs": envs,
+        "candidates": numbers,
+        "ranking": order,
+        "tied": tied,
+        "winner": order[0],
+        "complete": not missing,
+        "missing": missing,
+    }
+
+
+def markdown(result: dict[str, Any], baseline_label: str, incumbent: str, tie: float, header: str) -> str:
+    """The rule's table: a row per candidate in ranked order, its score and worst seed per env, then the verdict."""
+    envs = result["envs"]
+    rows = []
+    for label in result["ranking"]:
+        n = result["candidates"][label]
+        cells = [
+            f"{n['per_env'][e]['iqm']:.1f} ({n['per_env'][e]['ratio']:.2f}x); worst {n['per_env'][e]['worst_seed']:.1f}"
+            f" ({n['per_env'][e]['worst_ratio']:.2f}x); seeds {', '.join(map(str, n['per_env'][e]['seeds']))}"
+            for e in envs
+        ]
+        rows.append([label, *cells, f"{n['score']:.3f}", f"{n['worst']:.3f}", "yes" if label in result["tied"] else "no"])
+    columns = ["candidate", *envs, f"mean IQM ÷ {baseline_label}'s", "mean worst seed ÷ it",
+               f"within {tie:.0%} of the best"]
+    winner = result["winner"]
+    verdict = f"**Winner: {winner}**" + (" (the incumbent stays)." if winner == incumbent else f" (replaces {incumbent}).")
+    if not result["complete"]:
+        gaps = "; ".join(f"{label}: " + ", ".join(f"{e} seeds {', '.join(map(str, s))}" for e, s in cells.items())
+                         for label, cells in result["missing"].items())
+        verdict = f"**Provisional** (runs still to land: {gaps}). Leading now: {winner}."
+    baselines = ", ".join(f"{e} {result['candidates'][winner]['per_env'][e]['baseline_iqm']:.1f}" for e in envs)
+    return markdown_table(f"{header} {baseline_label}'s IQM: {baselines}.", columns, rows) + "\n" + verdict + "\n"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    # --seeds: the seeds every candidate needs on every env for a final verdict (none given: any seeds)
+    parser = arguments(__doc__, required=("out",), seeds=None, final_evals=FINAL_EVALS, docs_page=None,
+                       docs_block="choose")
+    parser.add_argument("--baseline", nargs=2, required=True, metavar=("LABEL", "GLOB"),
+                        help="the baseline every score is divided by: its label and a glob of run files")
+    parser.add_argument("--candidate", nargs=2, action="append", required=True, metavar=("LABEL", "GLOB"),
+                        help="a configuration: its label and a glob of run files")
+    parser.add_argument("--incumbent", required=True, help="the label of the current default")
+    parser.add_argument("--tie", type=float, default=TIE, help="relative band of the mean score for a tie")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    labels = [label for label, _ in args.candidate]
+    if len(set(labels)) != len(labels) or args.baseline[0] in labels:
+        raise ValueError(f"labels must differ, got baseline {args.baseline[0]!r} and candidates {labels}")
+    rows: dict[str, list[RunResult]] = {args.baseline[0]: load_row(*args.baseline)}
+    rows.update({label: load_row(label, pattern) for label, pattern in args.candidate})
+    settings = check_shared_settings(rows)
+    scores = {label: row_scores(runs, args.final_evals) for label, runs in rows.items()}
+    baseline = scores.pop(args.baseline[0])
+    result = choose(baseline, scores, args.incumbent, args.tie, args.seeds)
+    command = shlex.join(argv if argv is not None else sys.argv[1:])
+    header = (
+        f"The tuning rule on stored runs ({settings['steps']} env steps; a run's score is the mean of its last"
+        f" {args.final_evals} evaluations): each cell is the candidate's IQM over seeds and its worst seed, each"
+        f" divided by the baseline's IQM on that env. Command: `python -m benchmarks.choose {command}`."
+    )
+    table = markdown(result, args.baseline[0], args.incumbent, args.tie, header)
+    write_text(args.out / "choose.md", table)
+    report = {"baseline": args.baseline, "candidates": dict(args.candidate), "incumbent": args.incumbent,
+              "tie": args.tie, "seeds": args.seeds, "final_evals": args.final_evals, "result": result}
+    write_json(args.out / "choose.json", report)
+    if args.docs_page is not None:
+        update_readme(args.docs_page, table, args.docs_block)
+    print(table)
+    print(f"wrote {args.out / 'choose.json'}, {args.out / 'choose.md'}")
+    return report
+
+
+if __name__ == "__main__":
+    main()
