@@ -26,6 +26,7 @@ Example (the second tuning round)::
 
 import argparse
 import shlex
+import statistics
 import sys
 from typing import Any
 
@@ -46,7 +47,7 @@ def normalised(candidate: dict[str, dict[int, float]], baseline: dict[str, dict[
     :param baseline: env -> seed -> the baseline's run score
     :raises ValueError: when the baseline's IQM on an env is not positive (a ratio of returns means nothing then)
     """
-    per_env = {}
+    per_env: dict[str, dict[str, Any]] = {}
     for env_id, seeds in candidate.items():
         reference = float(iqm(np.array(list(baseline[env_id].values()))))
         if reference <= 0:
@@ -62,8 +63,8 @@ def normalised(candidate: dict[str, dict[int, float]], baseline: dict[str, dict[
         }
     return {
         "per_env": per_env,
-        "score": float(np.mean([cell["ratio"] for cell in per_env.values()])),
-        "worst": float(np.mean([cell["worst_ratio"] for cell in per_env.values()])),
+        "score": statistics.fmean(cell["ratio"] for cell in per_env.values()),
+        "worst": statistics.fmean(cell["worst_ratio"] for cell in per_env.values()),
     }
 
 
