@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.compare import update_readme
+from benchmarks.compare import publish
 from benchmarks.cross_grid import check_shared_settings, load_row, row_scores
-from benchmarks.protocol import FINAL_EVALS, RunResult, arguments, iqm, markdown_table, write_json, write_text
+from benchmarks.protocol import FINAL_EVALS, RunResult, arguments, iqm, markdown_table
 
 TIE = 0.05  # candidates whose mean score is within 5 % of the best are tied
 
@@ -174,14 +174,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f" divided by the baseline's IQM on that env. Command: `python -m benchmarks.choose {command}`."
     )
     table = markdown(result, args.baseline[0], args.incumbent, args.tie, header)
-    write_text(args.out / "choose.md", table)
     report = {"baseline": args.baseline, "candidates": dict(args.candidate), "incumbent": args.incumbent,
               "tie": args.tie, "seeds": args.seeds, "final_evals": args.final_evals, "result": result}
-    write_json(args.out / "choose.json", report)
-    if args.docs_page is not None:
-        update_readme(args.docs_page, table, args.docs_block)
-    print(table)
-    print(f"wrote {args.out / 'choose.json'}, {args.out / 'choose.md'}")
+    publish(args.out, "choose", table, report, args.docs_page, args.docs_block)
     return report
 
 

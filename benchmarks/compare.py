@@ -577,6 +577,28 @@ def update_readme(readme: pathlib.Path, table: str, block: str = "compare") -> N
     write_text(readme, text[: start + len(opening)] + "\n" + table + text[end:])
 
 
+def publish(out: pathlib.Path, name: str, table: str, report: dict[str, Any], docs_page: pathlib.Path | None,
+            docs_block: str, figures: tuple[pathlib.Path, ...] = ()) -> None:
+    """
+    Write a report script's results: ``out/<name>.md`` (the table), ``out/<name>.json`` (the report), the table
+    into the block ``docs_block`` of ``docs_page`` when one is given; then print the table and what was written.
+
+    :param out: the results folder
+    :param name: the files' stem (the script's name)
+    :param table: the Markdown table
+    :param report: the numbers
+    :param docs_page: the page whose block takes the table (None: no page)
+    :param docs_block: that block's name
+    :param figures: figures the script wrote, named in the printed list
+    """
+    write_text(out / f"{name}.md", table)
+    write_json(out / f"{name}.json", report)
+    if docs_page is not None:
+        update_readme(docs_page, table, docs_block)
+    print(table)
+    print("wrote " + ", ".join(str(path) for path in (out / f"{name}.json", out / f"{name}.md", *figures)))
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = arguments(
         __doc__,

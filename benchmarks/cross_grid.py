@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.compare import load_run, update_readme
+from benchmarks.compare import load_run, publish
 from benchmarks.protocol import (
     FINAL_EVALS,
     RunResult,
@@ -42,8 +42,6 @@ from benchmarks.protocol import (
     iqm_intervals,
     markdown_table,
     plot_curves,
-    write_json,
-    write_text,
 )
 
 # The settings two runs must share to be compared (their other settings are what a row varies)
@@ -136,14 +134,15 @@ def times_to_scores(rows: dict[str, list[RunResult]], per_env: dict[str, dict[st
             if label not in cells or not ours or not theirs:
                 continue
             target = cells[label]["iqm"]
-            times = [time_to_score(run, target, final_evals) for run in sorted(ours, key=lambda r: r.seed)]
-            if any(t is None for t in times):
+            found = [time_to_score(run, target, final_evals) for run in sorted(ours, key=lambda r: r.seed)]
+            times = [t for t in found if t is not None]
+            if len(times) < len(found):
                 continue
             table.setdefault(label, {})[env_id] = {
                 "target": target,
                 "times": times,
                 "median": float(np.median(times)),
-                "reached": sum(math.isfinite(t) for t in times),  # type: ignore[arg-type]
+                "reached": sum(math.isfinite(t) for t in times),
                 "row_wall_s": float(np.median([run.wall_s for run in theirs])),
             }
     return table
@@ -223,7 +222,7 @@ def markdown(summary: dict[str, Any], header: str) -> str:
             "—" if speed is None else f"{speed:.1f}",
         ])  # fmt: skip
     columns = ["row", *envs, "seeds", f"P({first} > row)", f"{first} ÷ row (IQM)", "env steps/s"]
-    uneven = {}  # the sides of P whose seeds are fewer than those of their IQM cells
+    uneven: dict[str, list[int]] = {}  # the sides of P whose seeds are fewer than those of their IQM cells
     for estimate in summary["probability_of_improvement"].values():
         for side, seeds in estimate["seeds"].items():
             if any(cell.get(side) is not None and cell[side]["seeds"] != seeds for cell in summary["per_env"].values()):
@@ -291,13 +290,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         table = f"{table}\n\n{times}"
     panels = {e: {label: [run for run in runs if run.env == e] for label, runs in rows.items()} for e in summary["envs"]}
     plot_curves(panels, args.out / "learning_curves.png", reps=args.reps)
-    write_text(args.out / "cross_grid.md", table)
     report = {"rows": dict(args.row), "final_evals": args.final_evals, "reps": args.reps, "summary": summary}
-    write_json(args.out / "cross_grid.json", report)
-    if args.docs_page is not None:
-        update_readme(args.docs_page, table, args.docs_block)
-    print(table)
-    print(f"wrote {args.out / 'cross_grid.json'}, {args.out / 'cross_grid.md'}")
+    publish(args.out, "cross_grid", table, report, args.docs_page, args.docs_block, (args.out / "learning_curves.png",))
     return report
 
 

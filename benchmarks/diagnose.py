@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.compare import load_run, update_readme
-from benchmarks.protocol import RunResult, arguments, markdown_table, write_json, write_text
+from benchmarks.compare import load_run, publish
+from benchmarks.protocol import RunResult, arguments, markdown_table
 
 # the columns of the table and the panels of the figure, in the order a reader checks them
 METRICS: dict[str, str] = {
@@ -93,13 +93,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     command = shlex.join(argv if argv is not None else sys.argv[1:])
     header = f"Diagnostics at each evaluation. Command: `python -m benchmarks.diagnose {command}`."
     table = markdown(runs, header)
-    write_text(args.out / "diagnose.md", table)
-    write_json(args.out / "diagnose.json", {"command": command, "runs": runs})
     plot(runs, args.out / "diagnose.png")
-    if args.docs_page is not None:
-        update_readme(args.docs_page, table, args.docs_block)
-    print(table)
-    print(f"wrote {args.out / 'diagnose.json'}, {args.out / 'diagnose.md'}, {args.out / 'diagnose.png'}")
+    publish(args.out, "diagnose", table, {"command": command, "runs": runs}, args.docs_page, args.docs_block,
+            (args.out / "diagnose.png",))
     return {"runs": runs}
 
 
