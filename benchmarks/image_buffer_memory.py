@@ -136,7 +136,9 @@ def memory_part(args: argparse.Namespace) -> dict[str, Any]:
             row["rss_growth_bytes"] = rss_bytes() - rss_before
             if isinstance(buffer, HistoryReplayBuffer):
                 batch = buffer.sample(256)
-                row["sampled_window"] = f"{tuple(batch.observations.shape)} {batch.observations.dtype}"
+                window = batch.observations
+                assert isinstance(window, th.Tensor), "image observations are sampled as one tensor"
+                row["sampled_window"] = f"{tuple(window.shape)} {window.dtype}"
                 del batch
         rows.append(row)
         del buffer

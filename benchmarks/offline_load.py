@@ -66,7 +66,14 @@ def same_windows(a: HistoryReplayBuffer, b: HistoryReplayBuffer, n_checked: int 
     indices = np.random.default_rng(1).integers(0, a.size(), size=n_checked)
     envs = np.zeros(n_checked, dtype=int)
     left, right = a.samples_at(indices, envs), b.samples_at(indices, envs)
-    return all(th.equal(x, y) for x, y in zip(left, right, strict=True))
+    return all(same_tensors(x, y) for x, y in zip(left, right, strict=True))
+
+
+def same_tensors(x: th.Tensor | dict[str, th.Tensor], y: th.Tensor | dict[str, th.Tensor]) -> bool:
+    """Whether two sampled fields (a tensor, or a dict of them for dict observations) are equal."""
+    if isinstance(x, dict) or isinstance(y, dict):
+        return isinstance(x, dict) and isinstance(y, dict) and x.keys() == y.keys() and all(th.equal(x[k], y[k]) for k in x)
+    return th.equal(x, y)
 
 
 def main() -> None:

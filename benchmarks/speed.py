@@ -40,7 +40,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
-from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.buffers import ReplayBuffer
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
@@ -56,10 +56,10 @@ PAPER_EPR = paper_critic(
     n_random_features=1024,
     policy_kwargs=dict(net_arch=dict(pi=[256, 256], f=[1024, 1024, 1024], g=[1024, 1024, 1024], qf=[1024])),
 )
-PAPER_SAC = dict(policy_kwargs=dict(net_arch=dict(pi=[256, 256], qf=[1024, 1024, 1024])))
+PAPER_SAC: dict[str, Any] = dict(policy_kwargs=dict(net_arch=dict(pi=[256, 256], qf=[1024, 1024, 1024])))
 
 
-def filled(model: BaseAlgorithm, steps: int = 600) -> BaseAlgorithm:
+def filled(model: OffPolicyAlgorithm, steps: int = 600) -> OffPolicyAlgorithm:
     """Fill the buffer with random steps (learning_starts above steps: no update happens)."""
     model.learn(steps)
     return model
@@ -71,7 +71,7 @@ def sync(device: str) -> None:
         th.cuda.synchronize()
 
 
-def updates_per_second(model: BaseAlgorithm, n_updates: int) -> float:
+def updates_per_second(model: OffPolicyAlgorithm, n_updates: int) -> float:
     sync(model.device.type)
     start = time.perf_counter()
     model.train(n_updates, 256)
@@ -79,7 +79,9 @@ def updates_per_second(model: BaseAlgorithm, n_updates: int) -> float:
     return n_updates / (time.perf_counter() - start)
 
 
-def interleaved(first: BaseAlgorithm, second: BaseAlgorithm, rounds: int, n_updates: int) -> tuple[list[float], list[float]]:
+def interleaved(
+    first: OffPolicyAlgorithm, second: OffPolicyAlgorithm, rounds: int, n_updates: int
+) -> tuple[list[float], list[float]]:
     """Updates/s of two models, measured round by round (the first, then the second, in each round)."""
     first_rates, second_rates = [], []
     for _ in range(rounds):
@@ -142,7 +144,7 @@ def matmul_rate(calls: list[tuple[str, tuple[int, ...], tuple[int, ...]]], devic
     return {"matmul_flops": float(flops), "matmul_seconds": best, "matmul_gflops_per_s": flops / best / 1e9}
 
 
-def paper_sizes(name: str, model: BaseAlgorithm, device: str, n_updates: int, repeats: int) -> dict[str, Any]:
+def paper_sizes(name: str, model: OffPolicyAlgorithm, device: str, n_updates: int, repeats: int) -> dict[str, Any]:
     model.train(2, 256)  # warm up
     counter = FlopCounterMode(display=False)
     with counter:
@@ -233,7 +235,8 @@ def paper_fraction(eager: EPR, compiled: EPR, device: str, n_updates: int, repea
 
 def _compile_sac_networks(sac: SAC) -> SAC:
     """SAC with its networks compiled (``nn.Module.compile``); SB3's train() itself stays eager."""
-    for module in (sac.actor.latent_pi, sac.actor.mu, sac.actor.log_std, sac.critic, sac.critic_target):
+    modules: tuple[th.nn.Module, ...] = (sac.actor.latent_pi, sac.actor.mu, sac.actor.log_std, sac.critic, sac.critic_target)  # type: ignore[assignment]
+    for module in modules:
         module.compile()
     return sac
 
@@ -244,7 +247,7 @@ def whole_loop(device: str, rounds: int, steps: int, with_sac_compiled: bool) ->
     warm-up (and the compile), interleaved round by round. EPR runs with the paper's critic (``epr_*``) and with
     its default critic, an f per head (``epr_per_head_*``).
     """
-    models: dict[str, BaseAlgorithm] = {
+    models: dict[str, OffPolicyAlgorithm] = {
         "epr_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True, **paper_critic()),
         "epr_eager": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, **paper_critic()),
         "epr_per_head_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True),

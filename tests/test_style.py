@@ -21,5 +21,5 @@ def test_ruff_check_passes():
 @pytest.mark.slow
 def test_mypy_passes(tmp_path):
     # a cold cache: about 45 s on an idle 2-core machine, several times that next to other jobs
-    result = run_tool("mypy", "sb3_epr", "--cache-dir", str(tmp_path / "mypy_cache"), timeout=1800)
+    result = run_tool("mypy", "sb3_epr", "benchmarks", "--cache-dir", str(tmp_path / "mypy_cache"), timeout=1800)
     assert result.returncode == 0, result.stdout + result.stderr
