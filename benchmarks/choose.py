@@ -13,6 +13,9 @@ files (nothing is trained), so that the choice is a script's output and not a re
   exact ties.
 
 The envs are those on which the baseline and every candidate have runs; a candidate missing an env is refused.
+Envs may differ in budget (steps, evaluation settings), but on one env every run shares them. A label given twice
+(``--candidate X GLOB1 --candidate X GLOB2``) takes the runs of both globs, so that an env's runs can come from
+another grid (a pilot's).
 Until every candidate has every seed of ``--seeds`` on every env, the verdict is marked provisional.
 
 Example (the second tuning round)::
@@ -147,34 +150,61 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     # --seeds: the seeds every candidate needs on every env for a final verdict (none given: any seeds)
     parser = arguments(__doc__, required=("out",), seeds=None, final_evals=FINAL_EVALS, docs_page=None,
                        docs_block="choose")
-    parser.add_argument("--baseline", nargs=2, required=True, metavar=("LABEL", "GLOB"),
-                        help="the baseline every score is divided by: its label and a glob of run files")
+    parser.add_argument("--baseline", nargs=2, action="append", required=True, metavar=("LABEL", "GLOB"),
+                        help="the baseline every score is divided by: its label and a glob of run files (given"
+                        " again with the same label, the runs of both globs: one env's runs can sit in another grid)")
     parser.add_argument("--candidate", nargs=2, action="append", required=True, metavar=("LABEL", "GLOB"),
-                        help="a configuration: its label and a glob of run files")
+                        help="a configuration: its label and a glob of run files (a label given twice: both globs)")
     parser.add_argument("--incumbent", required=True, help="the label of the current default")
     parser.add_argument("--tie", type=float, default=TIE, help="relative band of the mean score for a tie")
     return parser.parse_args(argv)
 
 
+def load_rows(pairs: list[list[str]]) -> dict[str, list[RunResult]]:
+    """
+    Label -> runs, for (label, glob) pairs; a label given more than once takes the runs of all its globs.
+
+    :raises ValueError: when a glob matches nothing, or one label has two runs of one env and seed
+    """
+    rows: dict[str, list[RunResult]] = {}
+    for label, pattern in pairs:
+        rows.setdefault(label, []).extend(load_row(label, pattern))
+    for label, runs in rows.items():
+        keys = [(run.env, run.seed) for run in runs]
+        twice = sorted({key for key in keys if keys.count(key) > 1})
+        if twice:
+            raise ValueError(f"{label!r} has two runs of (env, seed) {twice} among its globs")
+    return rows
+
+
+def settings_by_env(rows: dict[str, list[RunResult]]) -> dict[str, dict[str, Any]]:
+    """Env -> the steps and evaluation settings that every row's runs on it share (envs may differ in budget)."""
+    envs = sorted({run.env for runs in rows.values() for run in runs})
+    return {e: check_shared_settings({label: [r for r in runs if r.env == e] for label, runs in rows.items()}) for e in envs}
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
-    labels = [label for label, _ in args.candidate]
-    if len(set(labels)) != len(labels) or args.baseline[0] in labels:
-        raise ValueError(f"labels must differ, got baseline {args.baseline[0]!r} and candidates {labels}")
-    rows: dict[str, list[RunResult]] = {args.baseline[0]: load_row(*args.baseline)}
-    rows.update({label: load_row(label, pattern) for label, pattern in args.candidate})
-    settings = check_shared_settings(rows)
+    baseline_labels = {label for label, _ in args.baseline}
+    if len(baseline_labels) != 1:
+        raise ValueError(f"one baseline, under one label: got {sorted(baseline_labels)}")
+    baseline_label = baseline_labels.pop()
+    if baseline_label in {label for label, _ in args.candidate}:
+        raise ValueError(f"the baseline's label {baseline_label!r} is also a candidate's")
+    rows = load_rows(args.baseline + args.candidate)
+    settings = settings_by_env(rows)
     scores = {label: row_scores(runs, args.final_evals) for label, runs in rows.items()}
-    baseline = scores.pop(args.baseline[0])
+    baseline = scores.pop(baseline_label)
     result = choose(baseline, scores, args.incumbent, args.tie, args.seeds)
     command = shlex.join(argv if argv is not None else sys.argv[1:])
+    budgets = ", ".join(f"{e} at {cell['steps']} env steps" for e, cell in settings.items())
     header = (
-        f"The tuning rule on stored runs ({settings['steps']} env steps; a run's score is the mean of its last"
+        f"The tuning rule on stored runs ({budgets}; a run's score is the mean of its last"
         f" {args.final_evals} evaluations): each cell is the candidate's IQM over seeds and its worst seed, each"
         f" divided by the baseline's IQM on that env. Command: `python -m benchmarks.choose {command}`."
     )
-    table = markdown(result, args.baseline[0], args.incumbent, args.tie, header)
-    report = {"baseline": args.baseline, "candidates": dict(args.candidate), "incumbent": args.incumbent,
+    table = markdown(result, baseline_label, args.incumbent, args.tie, header)
+    report = {"baseline": args.baseline, "candidates": args.candidate, "incumbent": args.incumbent,
               "tie": args.tie, "seeds": args.seeds, "final_evals": args.final_evals, "result": result}
     publish(args.out, "choose", table, report, args.docs_page, args.docs_block)
     return report

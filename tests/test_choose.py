@@ -72,12 +72,13 @@ def test_refusals():
         choose.choose(BASELINE, {"x": good}, incumbent="x", tie=-0.1)
 
 
-def write_run(folder: pathlib.Path, algo: str, seed: int, curve: list[float]) -> None:
-    config = {"algo": algo, "env": "A-v0", "seed": seed, "steps": 400, "eval_freq": 100, "eval_episodes": 2}
-    run = RunResult(algo, "A-v0", seed, timesteps=[100 * (i + 1) for i in range(len(curve))], mean_returns=curve,
+def write_run(folder: pathlib.Path, algo: str, seed: int, curve: list[float], env: str = "A-v0",
+              steps: int = 400) -> None:
+    config = {"algo": algo, "env": env, "seed": seed, "steps": steps, "eval_freq": 100, "eval_episodes": 2}
+    run = RunResult(algo, env, seed, timesteps=[100 * (i + 1) for i in range(len(curve))], mean_returns=curve,
                     wall_s=10.0, config=config)
     (folder / "runs").mkdir(parents=True, exist_ok=True)
-    (folder / "runs" / f"{algo}__A-v0__{seed}.json").write_text(json.dumps(run.to_json()))
+    (folder / "runs" / f"{algo}__{env}__{seed}.json").write_text(json.dumps(run.to_json()))
 
 
 def test_main_reads_run_files_and_writes_the_docs_block(tmp_path):
@@ -103,3 +104,31 @@ def test_main_reads_run_files_and_writes_the_docs_block(tmp_path):
     assert text.startswith("before\n") and text.endswith("after\n") and "old" not in text
     assert "**Provisional**" in text and "Leading now: two" in text
     assert json.loads((tmp_path / "out" / "choose.json").read_text())["result"]["winner"] == "two"
+
+
+def test_an_env_from_another_grid_at_its_own_budget(tmp_path):
+    """A label given twice takes both globs' runs; B-v0 runs at twice A-v0's steps; one env mixing budgets is refused."""
+    for seed in range(2):
+        write_run(tmp_path / "base", "sac", seed, [100.0, 100.0])
+        write_run(tmp_path / "pilot", "sac", seed, [50.0, 50.0], env="B-v0", steps=800)
+        write_run(tmp_path / "c1", "epr", seed, [120.0, 120.0])
+        write_run(tmp_path / "pilot", "epr", seed, [40.0, 40.0], env="B-v0", steps=800)
+    pairs = [
+        "--baseline", "SAC", str(tmp_path / "base" / "runs" / "*.json"),
+        "--baseline", "SAC", str(tmp_path / "pilot" / "runs" / "sac__*.json"),
+        "--candidate", "one", str(tmp_path / "c1" / "runs" / "*.json"),
+        "--candidate", "one", str(tmp_path / "pilot" / "runs" / "epr__*.json"),
+        "--incumbent", "one", "--final-evals", "2", "--out", str(tmp_path / "out"),
+    ]  # fmt: skip
+    result = choose.main(pairs)["result"]
+    assert result["envs"] == ["A-v0", "B-v0"]
+    assert result["candidates"]["one"]["score"] == pytest.approx((1.2 + 0.8) / 2)
+    assert "B-v0 at 800 env steps" in (tmp_path / "out" / "choose.md").read_text()
+    with pytest.raises(ValueError, match=r"two runs of \(env, seed\)"):
+        choose.main([*pairs, "--candidate", "one", str(tmp_path / "c1" / "runs" / "*.json")])
+    write_run(tmp_path / "c2", "epr", 0, [1.0, 1.0], env="B-v0", steps=400)
+    with pytest.raises(ValueError, match="steps=400"):
+        choose.main([*pairs, "--candidate", "two", str(tmp_path / "c1" / "runs" / "*.json"),
+                             "--candidate", "two", str(tmp_path / "c2" / "runs" / "*.json")])
+    with pytest.raises(ValueError, match="one baseline, under one label"):
+        choose.main([*pairs, "--baseline", "other", str(tmp_path / "base" / "runs" / "*.json")])
