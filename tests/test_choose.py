@@ -1,12 +1,11 @@
 """benchmarks.choose: a tuning round's rule applied to stored runs, and its refusals."""
 
 import json
-import pathlib
 
 import pytest
 
 from benchmarks import choose
-from benchmarks.protocol import RunResult
+from tests.test_cross_grid import write_run  # one writer of run files for the report scripts' tests
 
 
 def scores(*values: float) -> dict[int, float]:
@@ -70,15 +69,6 @@ def test_refusals():
         choose.choose(BASELINE, {"x": {"A-v0": scores(1.0), "B-v0": scores(1.0)}, "y": good}, incumbent="x")
     with pytest.raises(ValueError, match="tie must be in"):
         choose.choose(BASELINE, {"x": good}, incumbent="x", tie=-0.1)
-
-
-def write_run(folder: pathlib.Path, algo: str, seed: int, curve: list[float], env: str = "A-v0",
-              steps: int = 400) -> None:
-    config = {"algo": algo, "env": env, "seed": seed, "steps": steps, "eval_freq": 100, "eval_episodes": 2}
-    run = RunResult(algo, env, seed, timesteps=[100 * (i + 1) for i in range(len(curve))], mean_returns=curve,
-                    wall_s=10.0, config=config)
-    (folder / "runs").mkdir(parents=True, exist_ok=True)
-    (folder / "runs" / f"{algo}__{env}__{seed}.json").write_text(json.dumps(run.to_json()))
 
 
 def test_main_reads_run_files_and_writes_the_docs_block(tmp_path):
