@@ -90,8 +90,9 @@ def choose(baseline: dict[str, dict[int, float]], candidates: dict[str, dict[str
     if not 0 <= tie < 1:
         raise ValueError(f"tie must be in [0, 1), got {tie}")
     envs = sorted(set(baseline).intersection(*(set(cells) for cells in candidates.values())))
+    every_env = set(baseline).union(*(set(cells) for cells in candidates.values()))
     for label, cells in candidates.items():
-        absent = sorted(set(baseline).union(*(set(c) for c in candidates.values())) - set(cells))
+        absent = sorted(every_env - set(cells))
         if absent:
             raise ValueError(f"candidate {label!r} has no runs on {absent}: every candidate runs on every env")
     if not envs:
@@ -105,12 +106,8 @@ def choose(baseline: dict[str, dict[int, float]], candidates: dict[str, dict[str
         key=lambda label: (label not in tied, -numbers[label]["worst"] if label in tied else -numbers[label]["score"],
                            label != incumbent),
     )
-    missing = {}
-    for label, cells in candidates.items():
-        gaps = {e: sorted(set(seeds) - set(cells[e])) for e in envs} if seeds else {}
-        gaps = {e: s for e, s in gaps.items() if s}
-        if gaps:
-            missing[label] = gaps
+    gaps = {label: {e: sorted(set(seeds or ()) - set(cells[e])) for e in envs} for label, cells in candidates.items()}
+    missing = {label: {e: s for e, s in by_env.items() if s} for label, by_env in gaps.items() if any(by_env.values())}
     return {
         "envs": envs,
         "candidates": numbers,
