@@ -176,11 +176,14 @@ def test_critic_encoder_grad_scale_scales_the_td_gradient_into_f() -> None:
         EPR("MlpPolicy", "Pendulum-v1", critic_encoder_grad_scale=0.0)
 
 
-def test_the_default_gradient_scale_is_the_tuned_one_without_the_bonus_and_the_papers_with_it(tmp_path) -> None:
-    assert EPR("MlpPolicy", "Pendulum-v1", **SMALL).critic_encoder_grad_scale == 0.1  # "per-head f"
+def test_the_default_gradient_scale_is_the_full_td_gradient_with_and_without_the_bonus(tmp_path) -> None:
+    plain = EPR("MlpPolicy", "Pendulum-v1", **SMALL)
+    assert plain.critic_encoder_grad_scale == 1.0 and plain.policy.encoder_per_head  # "per-head f"
     with_bonus = EPR("MlpPolicy", "Pendulum-v1", bonus_coef=1.0, **SMALL)
     assert with_bonus.critic_encoder_grad_scale == 1.0 and not with_bonus.policy.encoder_per_head  # the paper's critic
+    with pytest.raises(ValueError, match="critic_encoder_grad_scale"):
+        EPR("MlpPolicy", "Pendulum-v1", critic_encoder_grad_scale=None)  # type: ignore[arg-type]
     chosen = EPR("MlpPolicy", "Pendulum-v1", bonus_coef=1.0, critic_encoder_grad_scale=0.5, **SMALL)
     assert chosen.critic_encoder_grad_scale == 0.5  # an explicit value wins
     chosen.save(tmp_path / "chosen")
-    assert EPR.load(tmp_path / "chosen").critic_encoder_grad_scale == 0.5  # the resolved value is saved
+    assert EPR.load(tmp_path / "chosen").critic_encoder_grad_scale == 0.5  # the value is saved with the model

@@ -62,7 +62,8 @@ def test_each_model_keeps_the_policy_defaults_it_was_built_with(small_kwargs, tm
     import sb3_epr.epr.epr as epr_module
 
     monkeypatch.setattr(epr_module, "DEFAULT_POLICY_KWARGS", {})
-    before = EPR("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs)
+    # a model built with another gradient scale than today's default (1.0) keeps it
+    before = EPR("MlpPolicy", "Pendulum-v1", seed=0, critic_encoder_grad_scale=0.1, **small_kwargs)
     before.learn(small_kwargs["learning_starts"] + 5)
     before.save(tmp_path / "before")
     # as a file older than these fields: the TD gradient into f was then always in full
@@ -74,7 +75,7 @@ def test_each_model_keeps_the_policy_defaults_it_was_built_with(small_kwargs, tm
     for name in ("before", "without_field"):
         loaded = EPR.load(tmp_path / name)
         assert not loaded.policy.encoder_per_head
-        assert loaded.critic_encoder_grad_scale == (1.0 if name == "without_field" else before.critic_encoder_grad_scale)
+        assert loaded.critic_encoder_grad_scale == (1.0 if name == "without_field" else 0.1)
         np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], actions)
     after = EPR("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs)
     assert after.policy.encoder_per_head and "encoder_per_head" not in after.policy_kwargs

@@ -53,7 +53,7 @@ def test_configs_cover_every_env_and_build(path):
         assert entry.get("history_length", 1) == (4 if pomdp else 1), env_id
         if path == CPU_CONFIG:  # EPR's defaults: "per-head f" without the bonus (stated), the paper's with it
             bonus = entry.get("bonus_coef", 0.0) != 0.0
-            assert entry.get("critic_encoder_grad_scale") == (None if bonus else 0.1), env_id
+            assert entry.get("critic_encoder_grad_scale") == (None if bonus else 1.0), env_id
             assert "encoder_per_head" not in entry.get("policy_kwargs", ""), env_id  # the policy default applies
         expected_policy = "CnnPolicy" if env_id.endswith("Image-v4") or env_id.endswith("Image-v3") else None
         if "Pixels" in env_id:

@@ -9,15 +9,15 @@
 # POMDP ids (NoVel, -pomdp) use a history window of L = 4. Discrete-action ids (CartPoleNoVel-v1, ...) are left
 # out: EPR is for Box actions.
 # Bonus: the elliptical bonus coefficient is the paper's (Table 5): 5.0 for DM Control, 0 (EPR's default) elsewhere.
-# Configuration "per-head f" (EPR's defaults without the bonus, chosen on HopperNoVel-v5, AntNoVel-v5 and
-# PendulumNoVel-v1: see the docs' tuning page): each critic head has its own f (EPR's policy default
-# encoder_per_head=True) and the TD gradient into f is scaled by critic_encoder_grad_scale = 0.1. With the bonus
-# (the DM Control entries) the critic is the paper's: one f, the full TD gradient. The settings that the baselines
+# Configuration "per-head f" (EPR's defaults without the bonus, chosen on the tuning envs: see the docs' tuning
+# page): each critic head has its own f (EPR's policy default encoder_per_head=True) and the TD gradient into f is
+# in full (critic_encoder_grad_scale = 1.0). With the bonus (the DM Control entries) the critic is the paper's:
+# one f, the full TD gradient. The settings that the baselines
 # share (learning_starts, window, batch, update ratio, widths) are those of SAC's entries in the benchmarks.
 
 # --- classic control --------------------------------------------------------------------------------------------
 Pendulum-v1: &classic
-  critic_encoder_grad_scale: 0.1
+  critic_encoder_grad_scale: 1.0
   n_timesteps: 20000
   policy: 'MlpPolicy'
   learning_starts: 1000
@@ -42,7 +42,7 @@ LunarLanderContinuousNoVel-v3:
 
 # --- MuJoCo v5 (MDP: Table 1) and their masked-velocity POMDPs (<Name>NoVel-v5: Table 3) ------------------------
 HalfCheetah-v5: &mujoco
-  critic_encoder_grad_scale: 0.1
+  critic_encoder_grad_scale: 1.0
   n_timesteps: !!float 2e5
   policy: 'MlpPolicy'
   learning_starts: 10000
@@ -106,7 +106,7 @@ DMC-humanoid-run-pomdp-v0: *dmc_pomdp
 
 # --- image-based goal reaching (Fig. 1): Box uint8 (3, 84, 84) -> CnnPolicy, Dict image + goal -> MultiInputPolicy --
 FetchReachPixelsImage-v4: &pixels
-  critic_encoder_grad_scale: 0.1
+  critic_encoder_grad_scale: 1.0
   n_timesteps: !!float 1e5
   policy: 'CnnPolicy'
   learning_starts: 1000

@@ -12,7 +12,7 @@
 # embedding_dim 256, learning_starts 10000, a history window of L = 4 for the POMDPs, 200K env steps (the
 # paper's MuJoCo budget, section 5.1; it does not state the DM Control budget).
 # The critic is the paper's (heads sharing f, the full TD gradient into f), not the tuned "per-head f" configuration
-# of epr.yml: for that one at these sizes, drop encoder_per_head=False and critic_encoder_grad_scale: 1.0.
+# of epr.yml: for that one at these sizes, drop encoder_per_head=False (both take the full TD gradient).
 # The paper evaluates every 5K steps over 10 episodes: pass --eval-freq 5000 --eval-episodes 10.
 
 # --- classic control --------------------------------------------------------------------------------------------

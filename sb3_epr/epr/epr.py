@@ -63,12 +63,11 @@ from sb3_epr.epr.usage_checks import OnceWarnings, check_observations
 SelfEPR = TypeVar("SelfEPR", bound="EPR")
 
 # EPR's tuned configuration, "per-head f" (chosen on the tuning envs: see the tuning page): an f per critic head, a
-# policy default given under the user's policy_kwargs, and the TD gradient into f scaled by 0.1. Both apply without
-# the elliptical bonus (bonus_coef = 0), where they were tuned; with it the critic is the paper's (one f, whose phi
-# Sigma is built on, and the full TD gradient). Each model saves the policy defaults it was built with
-# (``default_policy_kwargs``) and its gradient scale, so that a saved model keeps them when these change.
+# policy default given under the user's policy_kwargs, and the full TD gradient into f. The f per head applies
+# without the elliptical bonus (bonus_coef = 0), where it was tuned; with it the critic is the paper's (one f, on
+# whose phi Sigma is built). Each model saves the policy defaults it was built with (``default_policy_kwargs``) and
+# its gradient scale, so that a saved model keeps them when these change.
 DEFAULT_POLICY_KWARGS: dict[str, Any] = {"encoder_per_head": True}
-DEFAULT_CRITIC_ENCODER_GRAD_SCALE = 0.1
 PAPER_CRITIC_ENCODER_GRAD_SCALE = 1.0  # the paper's joint training: the full TD gradient into f
 
 # The values of the attributes that a model file may not hold (older files): the behaviour before each existed
@@ -155,10 +154,9 @@ class EPR(OffPolicyAlgorithm):
         phi's effective rank, the gradient norms into f, the twin heads' gap) as ``train/`` keys every this many
         gradient steps, on the last batch (0: never). It is read-only and leaves training unchanged
     :param critic_encoder_grad_scale: with ``critic_trains_encoder=True``, the factor in (0, 1] on the gradient
-        that the TD loss sends into f (1: the full joint gradient, as in the paper; the forward pass is unchanged).
-        Eq. 18's gradient is not scaled. None (default): 0.1 with ``bonus_coef = 0`` (with the default f per
-        critic head, the tuned configuration: it keeps f mostly predictive, where the TD gradient would otherwise
-        dominate it), 1.0 with the bonus
+        that the TD loss sends into f (1, the default: the full joint gradient, as in the paper; the forward pass
+        is unchanged). Eq. 18's gradient is not scaled. A smaller factor keeps f closer to its predictive
+        objective; with an f per head, 0.1 and 0.3 scored below 1 on the tuning envs (see the docs' tuning page)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -221,15 +219,12 @@ class EPR(OffPolicyAlgorithm):
         bonus_schedule: str = "constant",
         compile_update: bool | dict[str, Any] = False,
         diagnostics_interval: int = 500,
-        critic_encoder_grad_scale: float | None = None,
+        critic_encoder_grad_scale: float = PAPER_CRITIC_ENCODER_GRAD_SCALE,
     ):
         BonusSettings(  # checks every bonus argument before anything is built
             bonus_coef, bonus_ridge, bonus_refresh_interval, bonus_sigma_mode, bonus_decay, bonus_rebuild_samples,
             bonus_schedule,
         )
-        if critic_encoder_grad_scale is None:  # the tuned configuration without the bonus, the paper's with it
-            tuned = bonus_coef == 0.0
-            critic_encoder_grad_scale = DEFAULT_CRITIC_ENCODER_GRAD_SCALE if tuned else PAPER_CRITIC_ENCODER_GRAD_SCALE
         check_arguments(
             history_length=history_length, embedding_dim=embedding_dim, n_random_features=n_random_features,
             buffer_size=buffer_size, batch_size=batch_size, representation_updates=representation_updates,
