@@ -89,10 +89,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     runs: dict[str, list[dict[str, float]]] = {}
     for path in args.runs:
         run = load_run(path)
-        runs[f"{run.algo} {run.env} s{run.seed}"] = run_rows(run)
+        # the grid's folder (benchmarks/results/<grid>/runs/<run>.json) tells apart runs of one env and seed
+        runs[f"{run.algo} {run.env} s{run.seed} ({path.resolve().parent.parent.name})"] = run_rows(run)
     command = shlex.join(argv if argv is not None else sys.argv[1:])
     header = f"Diagnostics at each evaluation. Command: `python -m benchmarks.diagnose {command}`."
     table = markdown(runs, header)
+    args.out.mkdir(parents=True, exist_ok=True)
     plot(runs, args.out / "diagnose.png")
     publish(args.out, "diagnose", table, {"command": command, "runs": runs}, args.docs_page, args.docs_block,
             (args.out / "diagnose.png",))

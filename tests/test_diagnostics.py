@@ -148,6 +148,13 @@ def test_compare_passes_the_callback_to_rl_zoo3_and_diagnose_reports_it(tmp_path
     assert [(r["return"], r["q_bias"]) for r in rows] == [(-900.0, 1.5), (-800.0, -2.0)]
     table = diagnose.markdown({"r": rows}, "header")
     assert table.count("\n| 50 |") + table.count("\n| 100 |") == 2
+    # the script writes its report into a folder that does not exist yet
+    run_file = tmp_path / "grid" / "runs" / "run.json"
+    run_file.parent.mkdir(parents=True)
+    run_file.write_text(json.dumps(run.to_json()))
+    report = diagnose.main([str(run_file), "--out", str(tmp_path / "new" / "report")])
+    assert [r["q_bias"] for r in report["runs"]["epr PendulumNoVel-v1 s0 (grid)"]] == [1.5, -2.0]
+    assert all((tmp_path / "new" / "report" / name).is_file() for name in ("diagnose.png", "diagnose.md", "diagnose.json"))
     with pytest.raises(ValueError, match="no diagnostics"):
         diagnose.run_rows(RunResult("epr", "PendulumNoVel-v1", 0, [50], [-900.0]))
 
