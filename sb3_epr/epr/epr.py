@@ -156,7 +156,7 @@ class EPR(OffPolicyAlgorithm):
     :param critic_encoder_grad_scale: with ``critic_trains_encoder=True``, the factor in (0, 1] on the gradient
         that the TD loss sends into f (1, the default: the full joint gradient, as in the paper; the forward pass
         is unchanged). Eq. 18's gradient is not scaled. A smaller factor keeps f closer to its predictive
-        objective; with an f per head, 0.1 and 0.3 scored below 1 on the tuning envs (see the docs' tuning page)
+        objective; with an f per head, 0.1 and 0.3 scored below 1.0 on the tuning env (see the docs' tuning page)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
