@@ -12,8 +12,8 @@
 # Configuration "per-head f" (EPR's defaults without the bonus, chosen on the tuning envs: see the docs' tuning
 # page): each critic head has its own f (EPR's policy default encoder_per_head=True) and the TD gradient into f is
 # in full (critic_encoder_grad_scale = 1.0). With the bonus (the DM Control entries) the critic is the paper's:
-# one f, the full TD gradient. The settings that the baselines
-# share (learning_starts, window, batch, update ratio, widths) are those of SAC's entries in the benchmarks.
+# one f, the full TD gradient. The settings that the baselines share (learning_starts, window, batch, update
+# ratio, widths) are those of SAC's entries in the benchmarks.
 
 # --- classic control --------------------------------------------------------------------------------------------
 Pendulum-v1: &classic
