@@ -40,6 +40,15 @@ def test_bad_sizes(kwargs, name):
         EPR("MlpPolicy", "Pendulum-v1", **kwargs)
 
 
+@pytest.mark.parametrize("name, value", [("n_random_features", 512), ("history_length", 4), ("embedding_dim", 32)])
+def test_policy_kwargs_that_name_an_argument_of_epr_are_refused(name, value):
+    # EPR passes these to the policy itself: in policy_kwargs they would be overridden by EPR's own value
+    with pytest.raises(ValueError, match=rf"policy_kwargs \['{name}'\] are arguments of EPR itself"):
+        EPR("MlpPolicy", "Pendulum-v1", policy_kwargs={name: value})
+    model = EPR("MlpPolicy", "Pendulum-v1", **{name: value})
+    assert getattr(model.policy, name) == value
+
+
 def test_predict_wrong_observation_shape(small_kwargs):
     model = EPR("MlpPolicy", "Pendulum-v1", **small_kwargs)
     with pytest.raises(ValueError, match="Unexpected observation shape"):

@@ -8,6 +8,23 @@ from typing import Any
 import numpy as np
 
 
+# EPR's arguments that it hands to the policy itself: given in policy_kwargs as well, they would be overridden
+ALGORITHM_POLICY_ARGUMENTS = (
+    "history_length", "embedding_dim", "n_random_features", "energy_lambda", "critic_trains_encoder",
+    "model_learning_rate",
+)  # fmt: skip
+
+
+def check_policy_kwargs(policy_kwargs: dict[str, Any] | None) -> None:
+    """Refuse ``policy_kwargs`` that name one of EPR's own arguments (EPR would override it without a word)."""
+    given_twice = sorted(set(policy_kwargs or {}) & set(ALGORITHM_POLICY_ARGUMENTS))
+    if given_twice:
+        raise ValueError(
+            f"policy_kwargs {given_twice} are arguments of EPR itself, which passes them to the policy: give them "
+            "to EPR(...) (in an rl-zoo3 config, as hyper-parameters), not in policy_kwargs"
+        )
+
+
 def check_arguments(**values: Any) -> None:  # noqa: C901
     """Refuse, naming the argument and the expected range, what would fail later or train into NaN."""
 

@@ -52,7 +52,7 @@ from sb3_epr.common.history import HistoryState, HistoryWindow
 from sb3_epr.common.update_steps import EagerSteps, UpdateSteps
 from sb3_epr.common.vec_env import watch_subproc_workers
 from sb3_epr.epr import diagnostics, offline
-from sb3_epr.epr.arguments import check_arguments
+from sb3_epr.epr.arguments import ALGORITHM_POLICY_ARGUMENTS, check_arguments, check_policy_kwargs
 from sb3_epr.epr.finite_guard import FiniteStateGuard
 from sb3_epr.epr.losses import energy_contrastive_loss, scale_gradient, soft_actor_loss, soft_q_loss, soft_td_target
 from sb3_epr.epr.model_files import check_epr_file
@@ -235,6 +235,7 @@ class EPR(OffPolicyAlgorithm):
             learning_starts=learning_starts, diagnostics_interval=diagnostics_interval,
             critic_encoder_grad_scale=critic_encoder_grad_scale,
         )
+        check_policy_kwargs(policy_kwargs)
         if compile_kwargs(compile_update) is not None and use_sde:
             # gSDE keeps its noise matrix, with its autograd graph, on the actor between calls: the compiler
             # cannot take gradients through a graph made outside the compiled step
@@ -363,14 +364,7 @@ class EPR(OffPolicyAlgorithm):
 
         :param user_policy_kwargs: the ``policy_kwargs`` given by the user
         """
-        extra: dict[str, Any] = {
-            "history_length": self.history_length,
-            "embedding_dim": self.embedding_dim,
-            "n_random_features": self.n_random_features,
-            "energy_lambda": self.energy_lambda,
-            "critic_trains_encoder": self.critic_trains_encoder,
-            "model_learning_rate": self.model_learning_rate,
-        }
+        extra: dict[str, Any] = {name: getattr(self, name) for name in ALGORITHM_POLICY_ARGUMENTS}
         if "optimizer_kwargs" not in user_policy_kwargs and self.device.type in ("cpu", "cuda"):
             # Fused Adam: one kernel per step instead of a loop over the parameters (faster updates, most at the
             # paper's sizes); pass optimizer_kwargs={} in policy_kwargs to opt out
