@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 
-# EPR's arguments that it hands to the policy itself: given in policy_kwargs as well, they would be overridden
+# EPR's arguments that it hands to the policy itself, so the user's policy_kwargs may not name them
 ALGORITHM_POLICY_ARGUMENTS = (
     "history_length", "embedding_dim", "n_random_features", "energy_lambda", "critic_trains_encoder",
     "model_learning_rate",
