@@ -357,15 +357,38 @@ class HistoryWrapperExtractor(BaseFeaturesExtractor):
 
 
 # ---------------------------------------------------------------------------------------------- EPR's f
+def history_steps(history: th.Tensor, history_length: int, step_dim: int, action_dim: int) -> tuple[th.Tensor, th.Tensor]:
+    """
+    Split the flat window x_t (the layout of ``EPRPolicy.history_features``, without a_t) into steps.
+
+    The flat layout is ``[step features (L * F), actions a_{t-L+1}, ..., a_{t-1} ((L - 1) * A), mask (L, for L > 1)]``.
+    Step k pairs the features of o_{t-L+1+k} with the action a_{t-L+k} before it; a_{t-L} is outside the window, so
+    the first step's action is zero (as for the episode's first step).
+
+    :param history: ``(B, L * F + (L - 1) * A + (L if L > 1 else 0))``
+    :param history_length: L
+    :param step_dim: F, the per-step observation features
+    :param action_dim: A
+    :return: steps ``(B, L, F + A)`` and mask ``(B, L)``
+    """
+    batch, length = history.shape[0], history_length
+    features_end = length * step_dim
+    actions_end = features_end + (length - 1) * action_dim
+    mask_end = actions_end + (length if length > 1 else 0)
+    if history.dim() != 2 or history.shape[1] != mask_end:
+        raise ValueError(f"Expected a flat window of shape (batch, {mask_end}), got {tuple(history.shape)}")
+    features = history[:, :features_end].reshape(batch, length, step_dim)
+    between = history[:, features_end:actions_end].reshape(batch, length - 1, action_dim)
+    previous_actions = th.cat([history.new_zeros(batch, 1, action_dim), between], dim=1)
+    mask = history[:, actions_end:mask_end] if length > 1 else history.new_ones(batch, 1)
+    return th.cat([features, previous_actions], dim=2), mask
+
+
 def window_steps(
     window: th.Tensor, history_length: int, step_dim: int, action_dim: int
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """
-    Split the flat window input of EPR's f (the layout of ``EPRPolicy.history_features``, then a_t) into steps.
-
-    The flat layout is ``[step features (L * F), actions a_{t-L+1}, ..., a_{t-1} ((L - 1) * A), mask (L, for L > 1),
-    a_t (A)]``. Step k pairs the features of o_{t-L+1+k} with the action a_{t-L+k} before it; a_{t-L} is outside
-    the window, so the first step's action is zero (as for the episode's first step).
+    Split the flat input of EPR's f, ``[x_t, a_t]``, into the steps of x_t (see :func:`history_steps`) and a_t.
 
     :param window: ``(B, L * F + (L - 1) * A + (L if L > 1 else 0) + A)``
     :param history_length: L
@@ -373,17 +396,11 @@ def window_steps(
     :param action_dim: A
     :return: steps ``(B, L, F + A)``, mask ``(B, L)`` and a_t ``(B, A)``
     """
-    batch, length = window.shape[0], history_length
-    features_end = length * step_dim
-    actions_end = features_end + (length - 1) * action_dim
-    mask_end = actions_end + (length if length > 1 else 0)
-    if window.shape[1] != mask_end + action_dim:
-        raise ValueError(f"Expected a flat window of size {mask_end + action_dim}, got {tuple(window.shape)}")
-    features = window[:, :features_end].reshape(batch, length, step_dim)
-    between = window[:, features_end:actions_end].reshape(batch, length - 1, action_dim)
-    previous_actions = th.cat([window.new_zeros(batch, 1, action_dim), between], dim=1)
-    mask = window[:, actions_end:mask_end] if length > 1 else window.new_ones(batch, 1)
-    return th.cat([features, previous_actions], dim=2), mask, window[:, mask_end:]
+    history_dim = history_length * step_dim + (history_length - 1) * action_dim + (history_length if history_length > 1 else 0)
+    if window.dim() != 2 or window.shape[1] != history_dim + action_dim:
+        raise ValueError(f"Expected a flat window of size {history_dim + action_dim}, got {tuple(window.shape)}")
+    steps, mask = history_steps(window[:, :history_dim], history_length, step_dim, action_dim)
+    return steps, mask, window[:, history_dim:]
 
 
 class WindowEmbedding(nn.Module):
@@ -420,3 +437,19 @@ class WindowEmbedding(nn.Module):
         """
         steps, mask, actions = window_steps(window, self.history_length, self.step_dim, self.action_dim)
         return self.head(th.cat([self.encoder(steps, mask), actions], dim=1))
+
+    @property
+    def encoding_dim(self) -> int:
+        """The size of :meth:`encode_history`'s output: the sequence encoder's ``features_dim``."""
+        return self.encoder.features_dim
+
+    def encode_history(self, history: th.Tensor) -> th.Tensor:
+        """
+        The sequence encoder's output on the window x_t alone, before a_t and the head join it: an action-free
+        encoding of the window (what the actor may read, ``EPRPolicy(actor_reads_encoding=True)``).
+
+        :param history: ``history_features(x_t)``, without a_t
+        :return: ``(B, encoding_dim)``
+        """
+        steps, mask = history_steps(history, self.history_length, self.step_dim, self.action_dim)
+        return self.encoder(steps, mask)

@@ -163,13 +163,21 @@ class HistoryActor(Actor):
         size = None if isinstance(observation, dict) else np.asarray(observation).shape[-1:]
         if size != (self.features_dim,):
             raise ValueError(
-                f"model.actor acts on the features of a history window (vectors of size {self.features_dim}), not on "
-                "observations. Act on observations with model.predict(obs, state=state, episode_start=episode_start) "
+                f"model.actor acts on its input built from a history window (vectors of size {self.features_dim}, "
+                "see EPRPolicy.actor_input), not on observations. "
+                "Act on observations with model.predict(obs, state=state, episode_start=episode_start) "
                 "(or model.policy.predict), which keeps the window; as tensor functions (torch.jit, ONNX export) "
                 "use model.policy(obs_tensor) for a fresh window, or model.policy.act_on_window(observations, "
                 "history_actions, history_mask) for a window of your own."
             )
         return super().predict(observation, state, episode_start, deterministic)
+
+
+def _check_switch(name: str, value: Any) -> bool:
+    """A True/False option of the policy, refused if it is anything else (such as 1 or "True" from a config)."""
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be True or False, got {value!r}")
+    return value
 
 
 def _as_hidden_dim(qf_arch: list[int] | int) -> int:
@@ -215,7 +223,8 @@ class EPRPolicy(BasePolicy):
     :param history_encoder: how f reads the window x_t: ``"mlp"`` (an MLP over the concatenated window, the
         default), ``"gru"`` or ``"transformer"`` (a sequence encoder over the L steps, each step the features of an
         observation and the action before it, then a_t and an MLP head of widths ``net_arch["f"]`` to d; see
-        :mod:`sb3_epr.common.history_encoders`). The actor reads the concatenated window in every case.
+        :mod:`sb3_epr.common.history_encoders`). The actor reads the concatenated window in every case (and, with
+        ``actor_reads_encoding``, the sequence encoder's output too).
     :param history_encoder_kwargs: widths of the sequence encoder (``hidden_dim`` for ``"gru"``; ``model_dim``,
         ``n_heads``, ``n_layers``, ``ff_dim`` for ``"transformer"``)
     :param layer_norm: a LayerNorm after every hidden layer of f and g (before the activation, as DroQ and
@@ -224,6 +233,11 @@ class EPRPolicy(BasePolicy):
         by its own eq. 18 and its head's TD loss; f~ and phi then have a head axis, ``(B, K, d)`` and ``(B, K, n)``.
         False: the heads share f and phi (only w1, W3, w2 differ), as in the paper. The policy's own default is
         False; ``EPR`` builds it with True (its tuned default) unless the elliptical bonus is on, which needs one phi
+    :param actor_reads_encoding: the actor reads, beside the window, the sequence encoder's output on it (the
+        action-free part of f, before a_t and f's head joins it; f_1's with ``encoder_per_head``), detached: f's
+        predictive encoding reaches the actor, and the actor's loss does not train f. Needs ``history_encoder``
+        ``"gru"`` or ``"transformer"``: the MLP f reads a_t with the window at its first layer, so it has no
+        action-free part
     """
 
     actor: HistoryActor
@@ -260,6 +274,7 @@ class EPRPolicy(BasePolicy):
         history_encoder_kwargs: dict[str, Any] | None = None,
         layer_norm: bool = False,
         encoder_per_head: bool = False,
+        actor_reads_encoding: bool = False,
     ):
         if not isinstance(action_space, spaces.Box):
             raise TypeError(f"EPR is for continuous control: the action space must be a gymnasium Box, got {action_space}")
@@ -315,12 +330,15 @@ class EPRPolicy(BasePolicy):
         self.n_critics = n_critics
         self.history_encoder_arch = history_encoder
         self.history_encoder_kwargs = dict(history_encoder_kwargs or {})
-        if not isinstance(layer_norm, bool):
-            raise TypeError(f"layer_norm must be True or False, got {layer_norm!r}")
-        self.layer_norm = layer_norm
-        if not isinstance(encoder_per_head, bool):
-            raise TypeError(f"encoder_per_head must be True or False, got {encoder_per_head!r}")
-        self.encoder_per_head = encoder_per_head
+        self.layer_norm = _check_switch("layer_norm", layer_norm)
+        self.encoder_per_head = _check_switch("encoder_per_head", encoder_per_head)
+        if _check_switch("actor_reads_encoding", actor_reads_encoding) and history_encoder == "mlp":
+            raise ValueError(
+                "actor_reads_encoding=True needs f with a sequence encoder (policy_kwargs history_encoder='gru' or "
+                "'transformer'): the MLP f reads a_t with the window at its first layer, so it has no action-free "
+                "encoding of the window for the actor to read"
+            )
+        self.actor_reads_encoding = actor_reads_encoding
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -365,13 +383,15 @@ class EPRPolicy(BasePolicy):
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
 
-        history_space = spaces.Box(-np.inf, np.inf, shape=(self.history_dim,), dtype=np.float32)
+        encoding_dim = self.actor_encoder().encoding_dim if self.actor_reads_encoding else 0
+        actor_input_dim = self.history_dim + encoding_dim
+        actor_input_space = spaces.Box(-np.inf, np.inf, shape=(actor_input_dim,), dtype=np.float32)
         self.actor = HistoryActor(
-            history_space,
+            actor_input_space,
             self.action_space,  # type: ignore[arg-type]
             net_arch=list(self.net_arch["pi"]),
-            features_extractor=FlattenExtractor(history_space),
-            features_dim=self.history_dim,
+            features_extractor=FlattenExtractor(actor_input_space),
+            features_dim=actor_input_dim,
             activation_fn=self.activation_fn,
             use_sde=self.use_sde,
             log_std_init=self.log_std_init,
@@ -417,6 +437,7 @@ class EPRPolicy(BasePolicy):
                 history_encoder_kwargs=self.history_encoder_kwargs,
                 layer_norm=self.layer_norm,
                 encoder_per_head=self.encoder_per_head,
+                actor_reads_encoding=self.actor_reads_encoding,
             )
         )
         return data
@@ -493,9 +514,24 @@ class EPRPolicy(BasePolicy):
         critic = self.critic_target if target_critic else self.critic
         return critic(self.phi(history, actions, target=target_encoder))
 
+    def actor_encoder(self) -> WindowEmbedding:
+        """The f whose sequence encoder the actor reads with ``actor_reads_encoding`` (f_1 with an f per head)."""
+        encoder = self.history_encoder
+        if isinstance(encoder, EncoderPerHead):
+            encoder = encoder.encoders[0]
+        if not isinstance(encoder, WindowEmbedding):
+            raise TypeError(f"f is {type(encoder).__name__}, which has no action-free encoding: use a sequence encoder")
+        return encoder
+
     def actor_input(self, history: th.Tensor) -> th.Tensor:
-        """The actor reads the window; a learned per-step encoder (CNN) is trained by f, g and the critic only."""
-        return history.detach() if self._extractor_has_params else history
+        """
+        The actor's input: the window x_t (a learned per-step encoder, such as a CNN, is trained by f, g and the
+        critic only), and with ``actor_reads_encoding`` the sequence encoder's output on it, detached.
+        """
+        window = history.detach() if self._extractor_has_params else history
+        if not self.actor_reads_encoding:
+            return window
+        return th.cat([window, self.actor_encoder().encode_history(history).detach()], dim=1)
 
     # ------------------------------------------------------------------ acting
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
