@@ -1,7 +1,6 @@
 """policy_kwargs=dict(actor_reads_encoding=True): the actor reads f's action-free encoding of the window, detached."""
 
 import gymnasium as gym
-import numpy as np
 import pytest
 import torch as th
 
@@ -22,7 +21,7 @@ def test_history_steps_split_the_window_as_f_does():
 
 
 @pytest.mark.parametrize("name", list(SEQUENCE_ENCODERS))
-def test_the_actor_reads_f1s_encoding_without_training_f(small_kwargs, tmp_path, name):
+def test_the_actor_reads_f1s_encoding_without_training_f(small_kwargs, tmp_path, name, act_alike):
     small_kwargs["policy_kwargs"].update(
         history_encoder=name, history_encoder_kwargs=SEQUENCE_ENCODERS[name], actor_reads_encoding=True
     )
@@ -60,15 +59,7 @@ def test_the_actor_reads_f1s_encoding_without_training_f(small_kwargs, tmp_path,
     model.save(tmp_path / "model")
     loaded = EPR.load(tmp_path / "model", env=gym.make("PendulumNoVel-v1"), device="cpu")
     assert loaded.policy.actor_reads_encoding
-    env = gym.make("PendulumNoVel-v1")
-    obs, _ = env.reset(seed=1)
-    state_a = state_b = None
-    for t in range(4):
-        start = np.array([t == 0])
-        action_a, state_a = model.predict(obs, state=state_a, episode_start=start, deterministic=True)
-        action_b, state_b = loaded.predict(obs, state=state_b, episode_start=start, deterministic=True)
-        np.testing.assert_array_equal(action_a, action_b)
-        obs, *_ = env.step(action_a)
+    act_alike(model, loaded, "PendulumNoVel-v1", 4, seed=1)
 
 
 def test_actor_reads_encoding_needs_a_sequence_encoder():

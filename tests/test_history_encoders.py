@@ -263,7 +263,7 @@ def test_default_f_is_the_mlp_over_the_window(small_kwargs):
 
 
 @pytest.mark.parametrize("name", list(SEQUENCE_ENCODERS))
-def test_epr_with_a_sequence_encoder_learns_saves_loads_and_predicts(small_kwargs, tmp_path, name):
+def test_epr_with_a_sequence_encoder_learns_saves_loads_and_predicts(small_kwargs, tmp_path, name, act_alike):
     small_kwargs["policy_kwargs"].update(history_encoder=name, history_encoder_kwargs=SEQUENCE_ENCODERS[name])
     model = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=3, seed=0, **small_kwargs)
     policy = model.policy
@@ -287,16 +287,7 @@ def test_epr_with_a_sequence_encoder_learns_saves_loads_and_predicts(small_kwarg
     for key, value in policy.state_dict().items():
         assert th.equal(value, state[key]), key
 
-    env = gym.make("PendulumNoVel-v1")
-    obs, _ = env.reset(seed=3)
-    state_a = state_b = None
-    for t in range(6):
-        start = np.array([t == 0])
-        action_a, state_a = model.predict(obs, state=state_a, episode_start=start, deterministic=True)
-        action_b, state_b = loaded.predict(obs, state=state_b, episode_start=start, deterministic=True)
-        np.testing.assert_array_equal(action_a, action_b)
-        assert env.action_space.contains(action_a)
-        obs, *_ = env.step(action_a)
+    state_a, obs = act_alike(model, loaded, "PendulumNoVel-v1", 6, seed=3)
     np.testing.assert_array_equal(state_a.history_mask, np.ones((1, 3)))
     # a state produced by one model continues in the other
     action_c, _ = loaded.predict(obs, state=state_a, episode_start=np.array([False]), deterministic=True)
