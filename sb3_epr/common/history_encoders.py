@@ -357,6 +357,18 @@ class HistoryWrapperExtractor(BaseFeaturesExtractor):
 
 
 # ---------------------------------------------------------------------------------------------- EPR's f
+def flat_window_size(history_length: int, step_dim: int, action_dim: int) -> int:
+    """
+    The size of the flat window x_t (``EPRPolicy.history_features``): L step features, the L - 1 actions between
+    them, and the mask of the L steps for L > 1.
+
+    :param history_length: L
+    :param step_dim: F, the per-step observation features
+    :param action_dim: A
+    """
+    return history_length * step_dim + (history_length - 1) * action_dim + (history_length if history_length > 1 else 0)
+
+
 def history_steps(history: th.Tensor, history_length: int, step_dim: int, action_dim: int) -> tuple[th.Tensor, th.Tensor]:
     """
     Split the flat window x_t (the layout of ``EPRPolicy.history_features``, without a_t) into steps.
@@ -374,7 +386,7 @@ def history_steps(history: th.Tensor, history_length: int, step_dim: int, action
     batch, length = history.shape[0], history_length
     features_end = length * step_dim
     actions_end = features_end + (length - 1) * action_dim
-    mask_end = actions_end + (length if length > 1 else 0)
+    mask_end = flat_window_size(length, step_dim, action_dim)
     if history.dim() != 2 or history.shape[1] != mask_end:
         raise ValueError(f"Expected a flat window of shape (batch, {mask_end}), got {tuple(history.shape)}")
     features = history[:, :features_end].reshape(batch, length, step_dim)
@@ -396,7 +408,7 @@ def window_steps(
     :param action_dim: A
     :return: steps ``(B, L, F + A)``, mask ``(B, L)`` and a_t ``(B, A)``
     """
-    history_dim = history_length * step_dim + (history_length - 1) * action_dim + (history_length if history_length > 1 else 0)
+    history_dim = flat_window_size(history_length, step_dim, action_dim)
     if window.dim() != 2 or window.shape[1] != history_dim + action_dim:
         raise ValueError(f"Expected a flat window of size {history_dim + action_dim}, got {tuple(window.shape)}")
     steps, mask = history_steps(window[:, :history_dim], history_length, step_dim, action_dim)

@@ -34,7 +34,12 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_epr.common.history import HistoryState, HistoryWindow
-from sb3_epr.common.history_encoders import SEQUENCE_ENCODER_NAMES, WindowEmbedding, make_sequence_encoder
+from sb3_epr.common.history_encoders import (
+    SEQUENCE_ENCODER_NAMES,
+    WindowEmbedding,
+    flat_window_size,
+    make_sequence_encoder,
+)
 from sb3_epr.common.torch_layers import check_image_size
 
 DEFAULT_NET_ARCH: dict[str, list[int]] = {"pi": [256, 256], "f": [256, 256], "g": [256, 256], "qf": [128]}
@@ -349,7 +354,7 @@ class EPRPolicy(BasePolicy):
         self._extractor_has_params = any(True for _ in self.features_extractor.parameters())
         step_dim = self.features_extractor.features_dim
         length = self.history_length
-        self.history_dim = length * step_dim + (length - 1) * action_dim + (length if length > 1 else 0)
+        self.history_dim = flat_window_size(length, step_dim, action_dim)
 
         norms: list[type[nn.Module]] = [nn.LayerNorm] if self.layer_norm else []
 
