@@ -11,6 +11,12 @@ from the buffer the contrastive accuracy, eq. 18's two terms, phi's effective ra
 loss and eq. 18 send into f, the twin heads' gap and the entropy coefficient (see ``sb3_epr.epr.diagnostics``).
 This script prints them next to the evaluation return, and writes ``<out>/diagnose.json``, ``<out>/diagnose.md``
 and ``<out>/diagnose.png``.
+
+With ``--summary-from STEP`` the table is instead one row per grid (the folder that holds the run files), each cell
+the median of a diagnostic over every record at STEP env steps or later of the grid's runs, and their range::
+
+    python -m benchmarks.diagnose benchmarks/results/round3_final_gru/runs/*.json \
+        benchmarks/results/round2_td1.0/runs/*.json --summary-from 30000 --out benchmarks/results/diagnose_round3
 """
 
 import pathlib
@@ -41,6 +47,18 @@ METRICS: dict[str, str] = {
 }
 
 
+# the diagnostics of the summary table: the faults that the tuning rounds aim at
+SUMMARY_METRICS: tuple[str, ...] = (
+    "phi_effective_rank_centered",
+    "f_effective_rank",
+    "q_bias_relative",
+    "contrastive_accuracy",
+    "q_head_gap",
+    "f_grad_norm_td",
+    "f_grad_norm_representation",
+)
+
+
 def run_rows(run: RunResult) -> list[dict[str, float]]:
     """One row per diagnostics record of ``run``, with the evaluation return of the same step."""
     records = run.extra.get("diagnostics") or []
@@ -57,6 +75,43 @@ def markdown(runs: dict[str, list[dict[str, float]]], header: str) -> str:
         cells = [[str(int(row["timesteps"])), *(f"{row.get(n, float('nan')):.3g}" for n in METRICS)] for row in rows]
         tables.append(markdown_table(f"**{name}**", ["steps", *METRICS.values()], cells))
     return "\n".join(tables)
+
+
+def summary(grids: dict[str, list[list[dict[str, float]]]], from_step: float) -> dict[str, dict[str, Any]]:
+    """
+    Per grid and diagnostic, the median, minimum and maximum over the records at ``from_step`` or later.
+
+    :param grids: grid name -> its runs, each a list of :func:`run_rows` rows
+    :param from_step: the first env step whose records count
+    :return: grid name -> ``runs`` (how many), ``records`` (how many counted) and, per metric, ``(median, min, max)``
+    :raises ValueError: when a grid has no record at ``from_step`` or later
+    """
+    result: dict[str, dict[str, Any]] = {}
+    for grid, runs in grids.items():
+        records = [row for rows in runs for row in rows if row["timesteps"] >= from_step]
+        if not records:
+            raise ValueError(f"the runs of {grid!r} have no diagnostics record at {from_step:g} env steps or later")
+        cells: dict[str, Any] = {"runs": len(runs), "records": len(records)}
+        for metric in SUMMARY_METRICS:
+            values = np.array([row.get(metric, np.nan) for row in records], dtype=float)
+            values = values[np.isfinite(values)]
+            cells[metric] = (float(np.median(values)), float(values.min()), float(values.max())) if values.size else None
+        result[grid] = cells
+    return result
+
+
+def summary_markdown(table: dict[str, dict[str, Any]], header: str) -> str:
+    """The summary as one table: a row per grid, each cell ``median (min to max)``."""
+
+    def number(x: float) -> str:
+        return f"{x:.0f}" if abs(x) >= 100 else f"{x:.3g}"
+
+    def cell(value: tuple[float, float, float] | None) -> str:
+        return "n/a" if value is None else f"{number(value[0])} ({number(value[1])} to {number(value[2])})"
+
+    rows = [[grid, str(cells["runs"]), str(cells["records"]), *(cell(cells[m]) for m in SUMMARY_METRICS)]
+            for grid, cells in table.items()]
+    return markdown_table(header, ["grid", "runs", "records", *(METRICS[m] for m in SUMMARY_METRICS)], rows)
 
 
 def plot(runs: dict[str, list[dict[str, float]]], path: pathlib.Path) -> None:
@@ -85,20 +140,34 @@ def plot(runs: dict[str, list[dict[str, float]]], path: pathlib.Path) -> None:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = arguments(__doc__, required=("out",), docs_page=None, docs_block="diagnose")
     parser.add_argument("runs", nargs="+", type=pathlib.Path, help="run files of benchmarks.compare --diagnostics")
+    parser.add_argument("--summary-from", type=float, default=None,
+                        help="the table is one row per grid: each diagnostic's median and range from this env step on")
     args = parser.parse_args(argv)
     runs: dict[str, list[dict[str, float]]] = {}
+    grids: dict[str, list[list[dict[str, float]]]] = {}
     for path in args.runs:
         run = load_run(path)
         # the grid's folder (benchmarks/results/<grid>/runs/<run>.json) tells apart runs of one env and seed
-        runs[f"{run.algo} {run.env} s{run.seed} ({path.resolve().parent.parent.name})"] = run_rows(run)
+        grid = path.resolve().parent.parent.name
+        rows = run_rows(run)
+        runs[f"{run.algo} {run.env} s{run.seed} ({grid})"] = rows
+        grids.setdefault(grid, []).append(rows)
     command = shlex.join(argv if argv is not None else sys.argv[1:])
-    header = f"Diagnostics at each evaluation. Command: `python -m benchmarks.diagnose {command}`."
-    table = markdown(runs, header)
+    result: dict[str, Any] = {"command": command, "runs": runs}
+    if args.summary_from is None:
+        header = f"Diagnostics at each evaluation. Command: `python -m benchmarks.diagnose {command}`."
+        table = markdown(runs, header)
+    else:
+        result["summary"] = summary(grids, args.summary_from)
+        header = (
+            f"Diagnostics from {args.summary_from:g} env steps on, per grid: the median over every evaluation's record "
+            f"of every run (min to max). Command: `python -m benchmarks.diagnose {command}`."
+        )
+        table = summary_markdown(result["summary"], header)
     args.out.mkdir(parents=True, exist_ok=True)
     plot(runs, args.out / "diagnose.png")
-    publish(args.out, "diagnose", table, {"command": command, "runs": runs}, args.docs_page, args.docs_block,
-            (args.out / "diagnose.png",))
-    return {"runs": runs}
+    publish(args.out, "diagnose", table, result, args.docs_page, args.docs_block, (args.out / "diagnose.png",))
+    return result
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """The learning diagnostics: their values mean what they say, and they leave training unchanged."""
 
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -157,6 +158,33 @@ def test_compare_passes_the_callback_to_rl_zoo3_and_diagnose_reports_it(tmp_path
     assert all((tmp_path / "new" / "report" / name).is_file() for name in ("diagnose.png", "diagnose.md", "diagnose.json"))
     with pytest.raises(ValueError, match="no diagnostics"):
         diagnose.run_rows(RunResult("epr", "PendulumNoVel-v1", 0, [50], [-900.0]))
+
+
+def test_diagnose_summary_gives_each_grid_the_median_and_range_from_a_step_on(tmp_path) -> None:
+    from benchmarks import diagnose
+    from benchmarks.protocol import RunResult
+
+    def write(grid: str, seed: int, biases: list[float]) -> pathlib.Path:
+        steps = [10 * (k + 1) for k in range(len(biases))]
+        records = [{"timesteps": float(t), "q_bias_relative": b, "f_effective_rank": 2.0}
+                   for t, b in zip(steps, biases, strict=True)]
+        run = RunResult("epr", "PendulumNoVel-v1", seed, steps, [0.0] * len(steps), extra={"diagnostics": records})
+        path = tmp_path / grid / "runs" / f"epr__PendulumNoVel-v1__{seed}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(run.to_json()))
+        return path
+
+    files = [write("a", 0, [9.0, 1.0, 3.0]), write("a", 1, [9.0, 2.0, 7.0]), write("b", 0, [-1.0, -5.0, 0.5])]
+    report = diagnose.main([*map(str, files), "--summary-from", "20", "--out", str(tmp_path / "report")])
+    a, b = report["summary"]["a"], report["summary"]["b"]
+    # grid a from step 20 on: 1, 3, 2, 7 (the 9s at step 10 are left out)
+    assert (a["runs"], a["records"]) == (2, 4) and a["q_bias_relative"] == (2.5, 1.0, 7.0)
+    assert b["q_bias_relative"] == (-2.25, -5.0, 0.5) and b["f_effective_rank"] == (2.0, 2.0, 2.0)
+    assert a["contrastive_accuracy"] is None  # not recorded: n/a, not a made-up number
+    table = (tmp_path / "report" / "diagnose.md").read_text()
+    assert "| a | 2 | 4 |" in table and "2.5 (1 to 7)" in table and "n/a" in table
+    with pytest.raises(ValueError, match="no diagnostics record at 100 env steps"):
+        diagnose.main([*map(str, files), "--summary-from", "100", "--out", str(tmp_path / "late")])
 
 
 def test_critic_encoder_grad_scale_scales_the_td_gradient_into_f() -> None:
