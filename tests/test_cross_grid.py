@@ -15,8 +15,10 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 STORED = ROOT / "benchmarks" / "results" / "compare_novel"
 
 
-def write_run(folder: pathlib.Path, algo: str, seed: int, curve: list[float], steps: int = 200, env: str = "A-v0") -> None:
-    config = {"algo": algo, "env": env, "seed": seed, "steps": steps, "eval_freq": 100, "eval_episodes": 2}
+def write_run(folder: pathlib.Path, algo: str, seed: int, curve: list[float], steps: int = 200, env: str = "A-v0",
+              params: list[str] | None = None) -> None:
+    config = {"algo": algo, "env": env, "seed": seed, "steps": steps, "eval_freq": 100, "eval_episodes": 2,
+              "params": params or []}
     run = RunResult(algo, env, seed, timesteps=[100 * (i + 1) for i in range(len(curve))], mean_returns=curve,
                     wall_s=10.0, config=config)
     (folder / "runs").mkdir(parents=True, exist_ok=True)
