@@ -54,10 +54,19 @@ def eager_reference():
     return small, model, _updates(model, 50)
 
 
-@pytest.mark.parametrize("mode", ["none", "pessimistic"])
+@pytest.mark.parametrize("mode", ["none", "pessimistic", "actor reads a GRU"])
 def test_one_graph_without_breaks(small_kwargs, mode):
-    """torch._dynamo.explain: the whole step (with the LCB's bonus terms too) is one graph, no break."""
-    kwargs = dict(bonus_coef=1.0) if mode != "none" else dict(n_extra_negatives=8)
+    """
+    torch._dynamo.explain: the whole step (with the LCB's bonus terms too, or with a GRU f whose encoding the actor
+    reads) is one graph, no break.
+    """
+    kwargs: dict = dict(bonus_coef=1.0) if mode == "pessimistic" else dict(n_extra_negatives=8)
+    if mode == "actor reads a GRU":
+        kwargs["history_length"] = 3
+        small_kwargs["policy_kwargs"].update(
+            history_encoder="gru", history_encoder_kwargs=dict(hidden_dim=8), actor_reads_encoding=True
+        )
+        mode = "none"
     model = _model(small_kwargs, False, **kwargs)
     model.compile_update = True  # explain() traces the step once (nothing is compiled)
     if mode != "none":

@@ -536,7 +536,9 @@ class EPRPolicy(BasePolicy):
         window = history.detach() if self._extractor_has_params else history
         if not self.actor_reads_encoding:
             return window
-        return th.cat([window, self.actor_encoder().encode_history(history).detach()], dim=1)
+        with th.no_grad():  # detached: no graph is built for the encoder's pass (the actor's loss does not train f)
+            encoding = self.actor_encoder().encode_history(history)
+        return th.cat([window, encoding], dim=1)
 
     # ------------------------------------------------------------------ acting
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
