@@ -35,6 +35,7 @@ METRICS: dict[str, str] = {
     "q_bias": "Q - G (counted steps)",
     "q_bias_relative": "(Q - G) / mean abs(G)",
     "q_head_gap": "abs(Q1 - Q2) on a batch",
+    "q_min_gap": "mean Q - min Q over heads",
     "contrastive_accuracy": "contrastive accuracy",
     "energy_positive": "eq. 18 positive energy",
     "energy_log_partition_sq": "eq. 18 (log Z)^2",

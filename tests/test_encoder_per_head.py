@@ -29,11 +29,30 @@ def test_each_head_reads_its_own_f(tmp_path) -> None:
     model.learn(100)
     values = model.diagnose()
     assert values["q_head_gap"] > 0 and 0 <= values["contrastive_accuracy"] <= 1
+    # with two heads, the mean minus the minimum is half their distance
+    assert values["q_min_gap"] == pytest.approx(values["q_head_gap"] / 2, rel=1e-4)
     model.save(tmp_path / "per_head")
     loaded = EPR.load(tmp_path / "per_head")
     assert loaded.policy.encoder_per_head
     for name, tensor in model.policy.state_dict().items():
         assert th.equal(tensor, loaded.policy.state_dict()[name]), name
+
+
+def test_three_heads_each_with_its_own_f(tmp_path) -> None:
+    model = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=2, seed=0,
+                policy_kwargs=dict(**ARCH, n_critics=3), **SMALL)
+    assert model.policy.encoder_per_head and model.policy.n_critics == 3
+    history = th.randn(5, model.policy.history_dim)
+    actions = th.rand(5, 1) * 2 - 1
+    assert model.policy.embed_history(history, actions).shape == (5, 3, 8)
+    assert model.policy.q_values(history, actions).shape == (5, 3)
+    model.learn(100)
+    values = model.diagnose()
+    assert values["q_min_gap"] > 0
+    model.save(tmp_path / "three_heads")
+    loaded = EPR.load(tmp_path / "three_heads")
+    assert loaded.policy.n_critics == 3
+    assert th.equal(loaded.policy.q_values(history, actions), model.policy.q_values(history, actions))
 
 
 def test_per_head_losses_are_the_sum_of_each_heads() -> None:

@@ -203,7 +203,9 @@ def batch_diagnostics(
     - ``f_grad_norm_td`` and ``f_grad_norm_representation``: the norms of the gradients that the TD loss and
       eq. 18 send into f (the TD one after ``critic_encoder_grad_scale``, and 0 when it sends none);
     - ``q_mean``, ``q_target_mean`` and ``q_head_gap``: the mean Q(x_t, a_t) of the heads, the mean TD target (no
-      bonus) and the mean |Q_1 - Q_2| between the first two heads (how much clipped double Q clips);
+      bonus) and the mean |Q_1 - Q_2| between the first two heads;
+    - ``q_min_gap``: the mean of (mean over heads of Q_j) - min_j Q_j, how far the clipped minimum of the TD target
+      and of the actor's loss sits below the heads' mean, for any number of heads (|Q_1 - Q_2| / 2 with two);
     - ``ent_coef``: SAC's entropy coefficient alpha_ent.
 
     With an f per head, the accuracy is over every head and the ranks are those of the first head.
@@ -239,6 +241,7 @@ def batch_diagnostics(
         "q_mean": float(q.detach().mean()),
         "q_target_mean": float(target_q.mean()),
         "q_head_gap": float((q[:, 0] - q[:, 1]).detach().abs().mean()) if q.shape[1] > 1 else 0.0,
+        "q_min_gap": float((q.mean(dim=1) - q.min(dim=1).values).detach().mean()),
         "ent_coef": float(ent_coef.reshape(-1)[0]),
     }
     if td_gradient_scale is not None:
