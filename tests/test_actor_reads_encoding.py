@@ -27,7 +27,7 @@ def test_the_actor_reads_f1s_encoding_without_training_f(small_kwargs, tmp_path,
     )
     model = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=3, seed=0, **small_kwargs)
     policy = model.policy
-    f_1, f_2 = policy.history_encoder.encoders
+    f_1, f_2, _ = policy.history_encoder.encoders  # EPR's default: three heads, an f each
     encoding_dim = SEQUENCE_ENCODERS[name].get("hidden_dim", SEQUENCE_ENCODERS[name].get("model_dim"))
     assert policy.actor.features_dim == policy.history_dim + encoding_dim
     history = th.randn(5, policy.history_dim)

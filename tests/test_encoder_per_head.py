@@ -13,7 +13,7 @@ ARCH = dict(net_arch=dict(pi=[16], f=[16], g=[16], qf=[8]))
 
 def test_each_head_reads_its_own_f(tmp_path) -> None:
     model = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=2, seed=0,
-                policy_kwargs=dict(**ARCH, encoder_per_head=True), **SMALL)
+                policy_kwargs=dict(**ARCH, encoder_per_head=True, n_critics=2), **SMALL)
     policy = model.policy
     history = th.randn(5, policy.history_dim)
     actions = th.rand(5, 1) * 2 - 1

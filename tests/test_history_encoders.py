@@ -244,10 +244,10 @@ def test_window_steps_splits_the_flat_window():
 
 def test_default_f_is_the_mlp_over_the_window(small_kwargs):
     model = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=3, **small_kwargs)
-    # EPR's default: an f per critic head, each one the MLP over the window
+    # EPR's default: three critic heads, each with its own f, the MLP over the window
     per_head = model.policy.history_encoder
     assert isinstance(per_head, EncoderPerHead) and model.policy.history_encoder_arch == "mlp"
-    assert len(per_head.encoders) == model.policy.n_critics == 2
+    assert len(per_head.encoders) == model.policy.n_critics == 3
     for f in per_head.encoders:
         assert isinstance(f, th.nn.Sequential)
         # 3 observations (3), the 2 actions between them, the mask (3), and a_t
@@ -267,10 +267,10 @@ def test_epr_with_a_sequence_encoder_learns_saves_loads_and_predicts(small_kwarg
     small_kwargs["policy_kwargs"].update(history_encoder=name, history_encoder_kwargs=SEQUENCE_ENCODERS[name])
     model = EPR("MlpPolicy", "PendulumNoVel-v1", history_length=3, seed=0, **small_kwargs)
     policy = model.policy
-    # EPR's default: an f per critic head (f_1, f_2), each a sequence encoder and its head
+    # EPR's default: an f per critic head (f_1, f_2, f_3), each a sequence encoder and its head
     assert isinstance(policy.history_encoder, EncoderPerHead) and isinstance(policy.history_encoder_target, EncoderPerHead)
     heads, target_heads = policy.history_encoder.encoders, policy.history_encoder_target.encoders
-    assert len(heads) == len(target_heads) == 2 and all(isinstance(f, WindowEmbedding) for f in [*heads, *target_heads])
+    assert len(heads) == len(target_heads) == 3 and all(isinstance(f, WindowEmbedding) for f in [*heads, *target_heads])
     assert all(f.head[0].in_features == 8 + 1 for f in heads)  # the encoder's features and a_t: no L-wide input
     before = [{k: v.clone() for k, v in f.encoder.state_dict().items()} for f in heads]
     model.learn(200)

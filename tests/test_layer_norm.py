@@ -17,8 +17,8 @@ def test_layer_norm_in_f_g_and_the_heads(tmp_path) -> None:
     policy = model.policy
     f_norms = [m for m in policy.history_encoder.modules() if isinstance(m, nn.LayerNorm)]
     g_norms = [m for m in policy.observation_encoder.modules() if isinstance(m, nn.LayerNorm)]
-    # f per critic head (EPR's default): two hidden layers in each of f_1 and f_2
-    assert [m.normalized_shape for m in f_norms] == [(16,)] * 4 and len(g_norms) == 1
+    # three critic heads with an f each (EPR's default): two hidden layers in each of f_1, f_2 and f_3
+    assert [m.normalized_shape for m in f_norms] == [(16,)] * 6 and len(g_norms) == 1
     assert not any(isinstance(m, nn.LayerNorm) for m in policy.actor.modules())
     model.learn(80)
     model.save(tmp_path / "ln")

@@ -91,8 +91,8 @@ def _lcb_q_gap(model: EPR, data, beta: float) -> float:
 def test_lcb_lowers_q_on_out_of_distribution_actions(minari_dataset):
     gaps, distance = {}, {}
     for beta in (0.0, 5.0):
-        # one f shared by the heads in both arms (Sigma needs one phi), so that only the LCB differs
-        shared_f = dict(net_arch=dict(pi=[32], f=[32], g=[32], qf=[32]), encoder_per_head=False)
+        # the paper's twin heads on one f in both arms (Sigma needs one phi), so that only the LCB differs
+        shared_f = dict(net_arch=dict(pi=[32], f=[32], g=[32], qf=[32]), encoder_per_head=False, n_critics=2)
         model = offline_model(seed=1, bonus_ridge=0.01, bonus_refresh_interval=50, tau=0.02, policy_kwargs=shared_f)
         bonus = ConfidenceBonusCallback(bonus_coef=beta) if beta else None
         model.learn_offline(minari_dataset, gradient_steps=400, callback=bonus, log_interval=0)

@@ -9,10 +9,10 @@
 # POMDP ids (NoVel, -pomdp) use a history window of L = 4. Discrete-action ids (CartPoleNoVel-v1, ...) are left
 # out: EPR is for Box actions.
 # Bonus: the elliptical bonus coefficient is the paper's (Table 5): 5.0 for DM Control, 0 (EPR's default) elsewhere.
-# Configuration "per-head f" (EPR's defaults without the bonus, chosen on the tuning envs: see the docs' tuning
-# page): each critic head has its own f (EPR's policy default encoder_per_head=True) and the TD gradient into f is
-# in full (critic_encoder_grad_scale = 1.0). With the bonus (the DM Control entries) the critic is the paper's:
-# one f, the full TD gradient. The settings that the baselines share (learning_starts, window, batch, update
+# Configuration "three heads" (EPR's defaults without the bonus, chosen on the tuning envs: see the docs' tuning
+# page): three critic heads, each with its own f (EPR's policy defaults n_critics=3, encoder_per_head=True), and the
+# TD gradient into f in full (critic_encoder_grad_scale = 1.0). With the bonus (the DM Control entries) the critic
+# is the paper's: twin heads on one f, the full TD gradient. The settings that the baselines share (learning_starts, window, batch, update
 # ratio, widths) are those of SAC's entries in the benchmarks.
 
 # --- classic control --------------------------------------------------------------------------------------------

@@ -11,8 +11,9 @@
 # Not in Table 5, so these are this package's choices: n_random_features 1024 (the critic's input width),
 # embedding_dim 256, learning_starts 10000, a history window of L = 4 for the POMDPs, 200K env steps (the
 # paper's MuJoCo budget, section 5.1; it does not state the DM Control budget).
-# The critic is the paper's (heads sharing f, the full TD gradient into f), not the tuned "per-head f" configuration
-# of epr.yml: for that one at these sizes, drop encoder_per_head=False (both take the full TD gradient).
+# The critic is the paper's (twin heads sharing f, the full TD gradient into f), not the tuned "three heads"
+# configuration of epr.yml: for that one at these sizes, drop encoder_per_head=False and n_critics=2 (both take the
+# full TD gradient).
 # The paper evaluates every 5K steps over 10 episodes: pass --eval-freq 5000 --eval-episodes 10.
 
 # --- classic control --------------------------------------------------------------------------------------------
@@ -31,7 +32,7 @@ Pendulum-v1: &paper_mujoco
   n_random_features: 1024
   # the paper's critic: the heads share f, and the TD gradient reaches f in full (EPR's CPU defaults differ)
   critic_encoder_grad_scale: 1.0
-  policy_kwargs: "dict(net_arch=dict(pi=[256, 256], f=[1024, 1024, 1024], g=[1024, 1024, 1024], qf=[1024]), encoder_per_head=False)"
+  policy_kwargs: "dict(net_arch=dict(pi=[256, 256], f=[1024, 1024, 1024], g=[1024, 1024, 1024], qf=[1024]), encoder_per_head=False, n_critics=2)"
 PendulumNoVel-v1: &paper_mujoco_pomdp
   <<: *paper_mujoco
   history_length: 4

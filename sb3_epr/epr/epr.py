@@ -62,12 +62,12 @@ from sb3_epr.epr.usage_checks import OnceWarnings, check_observations
 
 SelfEPR = TypeVar("SelfEPR", bound="EPR")
 
-# EPR's tuned configuration, "per-head f" (chosen on the tuning envs: see the tuning page): an f per critic head, a
-# policy default given under the user's policy_kwargs, and the full TD gradient into f. The f per head applies
-# without the elliptical bonus (bonus_coef = 0), where it was tuned; with it the critic is the paper's (one f, on
-# whose phi Sigma is built). Each model saves the policy defaults it was built with (``default_policy_kwargs``) and
-# its gradient scale, so that a saved model keeps them when these change.
-DEFAULT_POLICY_KWARGS: dict[str, Any] = {"encoder_per_head": True}
+# EPR's tuned configuration, "three heads" (chosen on the tuning envs: see the tuning page): three critic heads, each
+# with its own f, policy defaults given under the user's policy_kwargs, and the full TD gradient into f. They apply
+# without the elliptical bonus (bonus_coef = 0), where they were tuned; with it the critic is the paper's (twin
+# heads on one f, on whose phi Sigma is built). Each model saves the policy defaults it was built with
+# (``default_policy_kwargs``) and its gradient scale, so that a saved model keeps them when these change.
+DEFAULT_POLICY_KWARGS: dict[str, Any] = {"encoder_per_head": True, "n_critics": 3}
 PAPER_CRITIC_ENCODER_GRAD_SCALE = 1.0  # the paper's joint training: the full TD gradient into f
 
 # The values of the attributes that a model file may not hold (older files): the behaviour before each existed
@@ -112,8 +112,8 @@ class EPR(OffPolicyAlgorithm):
     :param stats_window_size: Window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments to be passed to the policy on creation (e.g. ``net_arch``), over
-        EPR's policy defaults (``encoder_per_head=True`` unless the bonus is on; ``encoder_per_head=False`` gives
-        the paper's shared f)
+        EPR's policy defaults (``encoder_per_head=True, n_critics=3`` unless the bonus is on;
+        ``encoder_per_head=False, n_critics=2`` gives the paper's twin heads on one shared f)
     :param verbose: Verbosity level: 0 for no output, 1 for info messages, 2 for debug messages
     :param seed: Seed for the pseudo random generators (it also fixes the random directions omega)
     :param device: Device (cpu, cuda, ...) on which the code should be run
@@ -322,7 +322,7 @@ class EPR(OffPolicyAlgorithm):
         user_policy_kwargs = self.policy_kwargs
         defaults = dict(self.default_policy_kwargs)
         if self.bonus_coef != 0.0:
-            defaults.pop("encoder_per_head", None)  # Sigma is built on one phi: the heads share f
+            defaults = {}  # the paper's critic: Sigma is built on one phi, so the twin heads share f
         algorithm_kwargs = self._algorithm_policy_kwargs(user_policy_kwargs)
         self.policy_kwargs = {**defaults, **user_policy_kwargs, **algorithm_kwargs}
         try:

@@ -14,7 +14,7 @@ DMC-pendulum-swingup-v0: &exploration
   bonus_coef: 5.0
   # the paper's critic in both arms (one f, the full TD gradient): "EPR (no bonus)" differs only in beta
   critic_encoder_grad_scale: 1.0
-  policy_kwargs: "dict(net_arch=dict(pi=[64, 64], f=[64, 64], g=[64, 64], qf=[64]), encoder_per_head=False)"
+  policy_kwargs: "dict(net_arch=dict(pi=[64, 64], f=[64, 64], g=[64, 64], qf=[64]), encoder_per_head=False, n_critics=2)"
 DMC-cheetah-run-sparse-v0: *exploration
 MountainCarContinuous-v0:
   <<: *exploration
