@@ -27,21 +27,21 @@ from typing import Any
 import numpy as np
 
 from sb3_epr.common.atomic_files import atomic_write
-from sb3_epr.epr.epr import PAPER_CRITIC_ENCODER_GRAD_SCALE
+from sb3_epr.epr.epr import PAPER_CRITIC_ENCODER_GRAD_SCALE, PAPER_CRITIC_POLICY_KWARGS
 
 FINAL_EVALS = 4  # the paper scores a run by the mean of its last 4 evaluations
 
 
 def paper_critic(**kwargs: Any) -> dict[str, Any]:
     """
-    EPR's keyword arguments with the paper's critic: twin heads on one shared f (``encoder_per_head=False`` and
-    ``n_critics=2``, merged into ``policy_kwargs``) and the full TD gradient into f (``critic_encoder_grad_scale=1.0``). The
+    EPR's keyword arguments with the paper's critic: twin heads on one shared f (``PAPER_CRITIC_POLICY_KWARGS``,
+    merged into ``policy_kwargs``) and the full TD gradient into f (``critic_encoder_grad_scale=1.0``). The
     benchmarks of the bonus, of offline learning and of speed measure this critic: Sigma needs one phi, and their
     arms must share one architecture.
 
     :param kwargs: EPR's other keyword arguments (``policy_kwargs`` is copied, not changed)
     """
-    policy_kwargs = {**kwargs.pop("policy_kwargs", {}), "encoder_per_head": False, "n_critics": 2}
+    policy_kwargs = {**kwargs.pop("policy_kwargs", {}), **PAPER_CRITIC_POLICY_KWARGS}
     return {"critic_encoder_grad_scale": PAPER_CRITIC_ENCODER_GRAD_SCALE, **kwargs, "policy_kwargs": policy_kwargs}
 
 

@@ -69,6 +69,9 @@ SelfEPR = TypeVar("SelfEPR", bound="EPR")
 # (``default_policy_kwargs``) and its gradient scale, so that a saved model keeps them when these change.
 DEFAULT_POLICY_KWARGS: dict[str, Any] = {"encoder_per_head": True, "n_critics": 3}
 PAPER_CRITIC_ENCODER_GRAD_SCALE = 1.0  # the paper's joint training: the full TD gradient into f
+# The paper's critic as policy_kwargs: twin heads on one shared f (the policy's own defaults, named so that they
+# win over DEFAULT_POLICY_KWARGS)
+PAPER_CRITIC_POLICY_KWARGS: dict[str, Any] = {"encoder_per_head": False, "n_critics": 2}
 
 # The values of the attributes that a model file may not hold (older files): the behaviour before each existed
 _ABSENT_ATTRIBUTE_VALUES: dict[str, Any] = {
