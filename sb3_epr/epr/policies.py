@@ -280,6 +280,7 @@ class EPRPolicy(BasePolicy):
         layer_norm: bool = False,
         encoder_per_head: bool = False,
         actor_reads_encoding: bool = False,
+        random_feature_scale: float = 1.0,
     ):
         if not isinstance(action_space, spaces.Box):
             raise TypeError(f"EPR is for continuous control: the action space must be a gymnasium Box, got {action_space}")
@@ -291,6 +292,12 @@ class EPRPolicy(BasePolicy):
         ):
             if int(value) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value}")
+        scale_is_number = isinstance(random_feature_scale, (int, float)) and not isinstance(random_feature_scale, bool)
+        if not (scale_is_number and math.isfinite(random_feature_scale) and random_feature_scale > 0):
+            raise ValueError(
+                f"random_feature_scale must be a finite number > 0 (omega_i ~ N(0, s^2 I_d); the paper's s is 1), "
+                f"got {random_feature_scale!r}"
+            )
         if history_encoder not in SEQUENCE_ENCODER_NAMES:
             raise ValueError(f"history_encoder must be one of {list(SEQUENCE_ENCODER_NAMES)}, got {history_encoder!r}")
         if history_encoder == "mlp" and history_encoder_kwargs:
@@ -326,6 +333,7 @@ class EPRPolicy(BasePolicy):
         self.embedding_dim = int(embedding_dim)
         self.n_random_features = int(n_random_features)
         self.energy_lambda = float(energy_lambda)
+        self.random_feature_scale = float(random_feature_scale)
         self.critic_trains_encoder = critic_trains_encoder
         self.model_learning_rate = model_learning_rate
         self.use_sde = use_sde
@@ -378,8 +386,9 @@ class EPRPolicy(BasePolicy):
         self.history_encoder_target.load_state_dict(self.history_encoder.state_dict())
         self.history_encoder_target.requires_grad_(False)
         self.observation_encoder = mlp(step_dim, self.net_arch["g"], self.embedding_dim)  # g
-        # omega_i ~ N(0, I_d): fixed, saved in the state dict, never trained (seeded by the algorithm's seed)
-        self.register_buffer("random_directions", th.randn(self.n_random_features, self.embedding_dim))
+        # omega_i ~ N(0, s^2 I_d): fixed, saved in the state dict, never trained (seeded by the algorithm's seed)
+        directions = th.randn(self.n_random_features, self.embedding_dim) * self.random_feature_scale
+        self.register_buffer("random_directions", directions)
 
         hidden_dim = _as_hidden_dim(self.net_arch["qf"])
         critic_args = (self.n_random_features, hidden_dim, self.n_critics, self.activation_fn, self.layer_norm)
@@ -443,6 +452,7 @@ class EPRPolicy(BasePolicy):
                 layer_norm=self.layer_norm,
                 encoder_per_head=self.encoder_per_head,
                 actor_reads_encoding=self.actor_reads_encoding,
+                random_feature_scale=self.random_feature_scale,
             )
         )
         return data
