@@ -18,7 +18,8 @@ against the machine's matmul rate at the same shapes, and replay-buffer bytes pe
    spaces).
 
 EPR is measured with the paper's critic (``benchmarks.protocol.paper_critic``: one f shared by the heads), except
-in the whole loop of ``--compile``, which also runs EPR's default f per head (two copies of f).
+in the whole loop of ``--compile``, which also runs EPR's default critic, three heads with an f each (three copies
+of f), and the twin heads with an f each ("per-head f", two copies).
 
 ``--compile`` measures ``EPR(compile_update=True)`` instead (writes benchmarks/results/speed_compile.json):
 updates/s compiled and eager at the defaults and at the paper's sizes (interleaved round by round, with the
@@ -26,7 +27,8 @@ fraction of the matmul rate at the paper's sizes), the compile time (the first c
 eager update) and the break-even number of updates (compile time / time saved per update), and the whole loop
 (``learn()``, each algorithm's defaults, Pendulum-v1) of EPR compiled against SB3 SAC eager and SAC with its
 networks compiled (``nn.Module.compile``; SB3's train() is not written to be captured whole). The whole loop also
-runs EPR's default critic (an f per head), compiled and eager, next to the paper's critic.
+runs EPR's default critic (three heads, an f each), compiled and eager, and the twin heads with an f each, compiled,
+next to the paper's critic.
 """
 
 import argparse
@@ -244,14 +246,18 @@ def _compile_sac_networks(sac: SAC) -> SAC:
 def whole_loop(device: str, rounds: int, steps: int, with_sac_compiled: bool) -> dict[str, Any]:
     """
     Env steps/s of ``learn()`` at each algorithm's defaults on Pendulum-v1 (one update per step), after the
-    warm-up (and the compile), interleaved round by round. EPR runs with the paper's critic (``epr_*``) and with
-    its default critic, an f per head (``epr_per_head_*``).
+    warm-up (and the compile), interleaved round by round. EPR runs with the paper's critic (``epr_*``), with its
+    default critic, three heads with an f each (``epr_three_heads_*``), and with twin heads with an f each
+    (``epr_per_head_twin_compiled``).
     """
     models: dict[str, OffPolicyAlgorithm] = {
         "epr_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True, **paper_critic()),
         "epr_eager": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, **paper_critic()),
-        "epr_per_head_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True),
-        "epr_per_head_eager": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device),
+        "epr_three_heads_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True),
+        "epr_three_heads_eager": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device),
+        "epr_per_head_twin_compiled": EPR(
+            "MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True, policy_kwargs=dict(n_critics=2)
+        ),
         "sac_eager": SAC("MlpPolicy", "Pendulum-v1", seed=0, device=device),
     }
     if with_sac_compiled:
@@ -274,7 +280,7 @@ def whole_loop(device: str, rounds: int, steps: int, with_sac_compiled: bool) ->
         "steps_per_s": {name: statistics.median(values) for name, values in rates.items()},
         "steps_per_s_rounds": rates,
     }
-    for compiled in ("epr_compiled", "epr_per_head_compiled"):
+    for compiled in ("epr_compiled", "epr_three_heads_compiled", "epr_per_head_twin_compiled"):
         for other in [name for name in models if name != compiled]:
             per_round = [c / o for c, o in zip(rates[compiled], rates[other], strict=True)]
             result[f"{compiled}_over_{other}"] = statistics.median(per_round)
