@@ -1,0 +1,209 @@
+"""
+The test grid's targets, read from the stored run files (nothing is trained): does EPR beat the baselines by the
+margins it is asked to, on the test envs?
+
+Each target compares EPR's runs with a baseline's runs of the same protocol (``benchmarks.cross_grid`` checks that
+the steps and the evaluation protocol match). A run's score is the mean of its last ``--final-evals``
+evaluations; an IQM is over the seeds that have landed. The targets:
+
+- on each POMDP env, EPR's IQM ≥ a multiple of SAC+history's (``--history-multiple ENV=X``; by default 1.5 on
+  ``HalfCheetahNoVel-v5`` and 1 on ``Walker2dNoVel-v5``);
+- on ``--sequence-env`` (``HalfCheetahNoVel-v5``), EPR's IQM ≥ the best of SAC+GRU's and SAC+Transformer's;
+- over the POMDP envs, P(EPR > each baseline) ≥ ``--min-probability`` (0.6), rliable's probability of
+  improvement;
+- on each POMDP env, EPR's worst seed ≥ SAC+history's worst seed;
+- on the MDP env (the runs of ``--epr-mdp`` and ``--sac``), EPR's IQM ≥ SAC's.
+
+Each line says the threshold, the measured value, and "met" or by how much it is missed (a share of the threshold
+for returns, a difference for probabilities). While a grid is landing, the header names the seeds that each side
+has, and the verdicts are provisional.
+
+Example (the fourth tuning round's test grid on the docs' tuning page)::
+
+    python -m benchmarks.targets --epr 'benchmarks/results/round4_test_novel/runs/epr__*.json' \\
+        --epr-mdp 'benchmarks/results/round4_test_mdp/runs/epr__*.json' \\
+        --out benchmarks/results/targets_round4 --docs-page docs/guide/tuning.md --docs-block round4_targets
+"""
+
+import argparse
+import shlex
+import sys
+from typing import Any
+
+import numpy as np
+
+from benchmarks.compare import publish
+from benchmarks.cross_grid import check_shared_settings, load_row, row_scores
+from benchmarks.protocol import FINAL_EVALS, arguments, improvement_intervals, iqm, markdown_table
+
+RESULTS = "benchmarks/results"
+BASELINES = {
+    "SAC+history": f"{RESULTS}/compare_novel/runs/sac_history__*.json",
+    "SAC+GRU": f"{RESULTS}/compare_novel/runs/sac_gru__*.json",
+    "SAC+Transformer": f"{RESULTS}/compare_novel/runs/sac_transformer__*.json",
+}
+SAC_MDP = f"{RESULTS}/compare_mdp/runs/sac__*.json"
+SEQUENCE_BASELINES = ("SAC+GRU", "SAC+Transformer")
+
+
+def verdict(measured: float, threshold: float, relative: bool) -> str:
+    """
+    "met", or how far ``measured`` falls short of ``threshold``: a share of it (``relative``; returns) or the
+    difference (probabilities).
+    """
+    if measured >= threshold:
+        return "met"
+    if relative and threshold > 0:
+        return f"missed by {100 * (threshold - measured) / threshold:.0f} %"
+    return f"missed by {threshold - measured:.2f}"
+
+
+def targets(
+    epr: dict[str, dict[int, float]],
+    baselines: dict[str, dict[str, dict[int, float]]],
+    epr_mdp: dict[str, dict[int, float]] | None,
+    sac_mdp: dict[str, dict[int, float]] | None,
+    history_multiples: dict[str, float],
+    sequence_env: str,
+    min_probability: float,
+    reps: int,
+) -> list[dict[str, Any]]:
+    """
+    The targets' lines.
+
+    :param epr: env -> seed -> score, EPR's POMDP runs
+    :param baselines: ``SAC+history``, ``SAC+GRU``, ``SAC+Transformer`` -> env -> seed -> score
+    :param epr_mdp: EPR's runs on the MDP env (None: no MDP line)
+    :param sac_mdp: SAC's runs on the MDP env
+    :param history_multiples: POMDP env -> the multiple of SAC+history's IQM that EPR's must reach
+    :param sequence_env: the env where EPR's IQM must reach the best of the sequence baselines
+    :param min_probability: the probability of improvement each baseline must be beaten with
+    :param reps: bootstrap replications of the probabilities' CIs
+    :return: one dict per target: ``target``, ``threshold``, ``measured``, ``verdict``, ``met``
+    """
+    history = baselines["SAC+history"]
+    for env_id in history_multiples:
+        for label, cells in [("EPR", epr), ("SAC+history", history)]:
+            if env_id not in cells:
+                raise ValueError(f"{label} has no run on {env_id} (the POMDP envs of --history-multiple)")
+    lines: list[dict[str, Any]] = []
+
+    def add(target: str, threshold: float, measured: float, relative: bool, text: str) -> None:
+        lines.append({"target": target, "threshold": threshold, "measured": measured, "measured_text": text,
+                      "verdict": verdict(measured, threshold, relative), "met": bool(measured >= threshold)})
+
+    def iqm_of(cells: dict[int, float]) -> float:
+        return float(iqm(np.array(list(cells.values()))))
+
+    for env_id, multiple in history_multiples.items():
+        ours, theirs = iqm_of(epr[env_id]), iqm_of(history[env_id])
+        ratio = f", {ours / theirs:.2f}x" if theirs > 0 else ""
+        threshold = multiple * theirs
+        add(f"`{env_id}`: IQM ≥ {multiple:g}x SAC+history's {theirs:.1f} (= {threshold:.1f})", threshold, ours, True,
+            f"{ours:.1f}{ratio}")
+    sequence = {label: iqm_of(baselines[label][sequence_env]) for label in SEQUENCE_BASELINES
+                if sequence_env in baselines[label]}
+    if sequence:
+        best = max(sequence, key=lambda label: sequence[label])
+        ours = iqm_of(epr[sequence_env])
+        ratios = ", ".join(f"{ours / value:.2f}x {label}" for label, value in sequence.items() if value > 0)
+        add(f"`{sequence_env}`: IQM ≥ the best of {' and '.join(sequence)} ({best}, {sequence[best]:.1f})",
+            sequence[best], ours, True, f"{ours:.1f}, {ratios}")
+    envs = list(history_multiples)
+    scores = {"EPR": {e: epr[e] for e in envs}, **{
+        label: {e: cells[e] for e in envs if e in cells} for label, cells in baselines.items()}}
+    probabilities = improvement_intervals(scores, "EPR", envs, reps)
+    for label in baselines:
+        if label in probabilities:
+            estimate = probabilities[label]
+            low, high = estimate["ci"]
+            add(f"P(EPR > {label}) over {', '.join(f'`{e}`' for e in envs)} ≥ {min_probability:g}", min_probability,
+                estimate["value"], False, f"{estimate['value']:.2f} [{low:.2f}, {high:.2f}]")
+    for env_id in history_multiples:
+        ours, theirs = min(epr[env_id].values()), min(history[env_id].values())
+        add(f"worst seed ≥ SAC+history's worst, `{env_id}` ({theirs:.1f})", theirs, ours, True, f"{ours:.1f}")
+    if epr_mdp is not None and sac_mdp is not None:
+        for env_id in sorted(set(epr_mdp) & set(sac_mdp)):
+            ours, theirs = iqm_of(epr_mdp[env_id]), iqm_of(sac_mdp[env_id])
+            mdp = improvement_intervals({"EPR": {env_id: epr_mdp[env_id]}, "SAC": {env_id: sac_mdp[env_id]}},
+                                        "EPR", [env_id], reps)["SAC"]
+            ratio = f", {ours / theirs:.2f}x" if theirs > 0 else ""
+            add(f"`{env_id}`: IQM ≥ SAC's ({theirs:.1f})", theirs, ours, True,
+                f"{ours:.1f}{ratio}; P(EPR > SAC) = {mdp['value']:.2f} [{mdp['ci'][0]:.2f}, {mdp['ci'][1]:.2f}]")
+    return lines
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = arguments(__doc__, required=("out",), final_evals=FINAL_EVALS, reps=2000, docs_page=None, docs_block="targets")
+    parser.add_argument("--epr", required=True, help="a glob of EPR's run files on the POMDP test envs")
+    parser.add_argument("--epr-mdp", default=None, help="a glob of EPR's run files on the MDP env")
+    for label, pattern in BASELINES.items():
+        option = "--" + label.lower().replace("sac+", "")
+        parser.add_argument(option, default=pattern, help=f"a glob of {label}'s run files (default: {pattern})")
+    parser.add_argument("--sac", default=SAC_MDP, help=f"a glob of SAC's run files on the MDP env (default: {SAC_MDP})")
+    parser.add_argument("--history-multiple", nargs="+", default=["HalfCheetahNoVel-v5=1.5", "Walker2dNoVel-v5=1"],
+                        metavar="ENV=X", help="the POMDP envs, each with the multiple of SAC+history's IQM to reach")
+    parser.add_argument("--sequence-env", default="HalfCheetahNoVel-v5",
+                        help="the env where EPR must reach the best of SAC+GRU and SAC+Transformer")
+    parser.add_argument("--min-probability", type=float, default=0.6)
+    return parser.parse_args(argv)
+
+
+def history_multiples(pairs: list[str]) -> dict[str, float]:
+    """``ENV=X`` pairs -> env -> X, refusing a pair without ``=`` or with a multiple that is not a number > 0."""
+    multiples: dict[str, float] = {}
+    for pair in pairs:
+        env_id, sep, value = pair.partition("=")
+        try:
+            multiple = float(value)
+        except ValueError:
+            multiple = float("nan")
+        if not sep or not env_id or not multiple > 0:
+            raise ValueError(
+                f"--history-multiple takes ENV=X with X a number > 0 (e.g. HalfCheetahNoVel-v5=1.5), got {pair!r}"
+            )
+        multiples[env_id] = multiple
+    return multiples
+
+
+def seeds_text(label: str, cells: dict[str, dict[int, float]]) -> str:
+    """The seeds that have landed on each env, ``"EPR: A-v0 0, 1; B-v0 0"``."""
+    return f"{label}: " + "; ".join(f"{e} {', '.join(map(str, seeds))}" for e, seeds in sorted(cells.items()))
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    multiples = history_multiples(args.history_multiple)
+    pomdp = {"EPR": load_row("EPR", args.epr)}
+    pomdp.update({label: load_row(label, getattr(args, label.lower().replace("sac+", ""))) for label in BASELINES})
+    check_shared_settings(pomdp)
+    mdp = None
+    if args.epr_mdp is not None:
+        mdp = {"EPR": load_row("EPR (MDP)", args.epr_mdp), "SAC": load_row("SAC", args.sac)}
+        check_shared_settings(mdp)
+    scores = {label: row_scores(runs, args.final_evals) for label, runs in pomdp.items()}
+    mdp_scores = None if mdp is None else {label: row_scores(runs, args.final_evals) for label, runs in mdp.items()}
+    lines = targets(
+        scores["EPR"], {label: scores[label] for label in BASELINES},
+        None if mdp_scores is None else mdp_scores["EPR"], None if mdp_scores is None else mdp_scores["SAC"],
+        multiples, args.sequence_env, args.min_probability, args.reps,
+    )  # fmt: skip
+    command = shlex.join(argv if argv is not None else sys.argv[1:])
+    landed = [seeds_text("EPR", scores["EPR"])]
+    if mdp_scores is not None:
+        landed.append(seeds_text("EPR (MDP)", mdp_scores["EPR"]))
+    met = sum(line["met"] for line in lines)
+    header = (
+        f"The test grid's targets: {met} of {len(lines)} met. A run's score is the mean of its last {args.final_evals}"
+        f" evaluations; IQMs over the seeds landed ({'; '.join(landed)}). Command: `python -m benchmarks.targets"
+        f" {command}`."
+    )
+    rows = [[line["target"], line["measured_text"], line["verdict"]] for line in lines]
+    table = markdown_table(header, ["target", "measured", "verdict"], rows)
+    report = {"args": vars(args) | {"out": str(args.out), "docs_page": str(args.docs_page)}, "met": met, "lines": lines}
+    publish(args.out, "targets", table, report, args.docs_page, args.docs_block)
+    return report
+
+
+if __name__ == "__main__":
+    main()
