@@ -15,8 +15,8 @@ evaluations; an IQM is over the seeds that have landed. The targets:
 - on the MDP env (the runs of ``--epr-mdp`` and ``--sac``), EPR's IQM ≥ SAC's.
 
 Each line says the threshold, the measured value, and "met" or by how much it is missed (a share of the threshold
-for returns, a difference for probabilities). While a grid is landing, the header names the seeds that each side
-has, and the verdicts are provisional.
+for returns, a difference for probabilities). While a grid is landing (fewer than ``--expected-seeds`` of EPR's
+runs on an env), the header says that the verdicts are provisional and names the seeds that have landed.
 
 Example (the fourth tuning round's test grid on the docs' tuning page)::
 
@@ -146,6 +146,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--sequence-env", default="HalfCheetahNoVel-v5",
                         help="the env where EPR must reach the best of SAC+GRU and SAC+Transformer")
     parser.add_argument("--min-probability", type=float, default=0.6)
+    parser.add_argument("--expected-seeds", type=int, default=5,
+                        help="the seeds of a complete grid: with fewer landed on an env, the verdicts are provisional")
     return parser.parse_args(argv)
 
 
@@ -193,14 +195,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if mdp_scores is not None:
         landed.append(seeds_text("EPR (MDP)", mdp_scores["EPR"]))
     met = sum(line["met"] for line in lines)
+    counts = [len(cells) for grid in [scores["EPR"], *([] if mdp_scores is None else [mdp_scores["EPR"]])]
+              for cells in grid.values()]
+    provisional = min(counts) < args.expected_seeds
+    expected = args.expected_seeds * len(counts)
+    status = f"provisional, {sum(counts)} of {expected} EPR runs landed" if provisional else "complete"
     header = (
-        f"The test grid's targets: {met} of {len(lines)} met. A run's score is the mean of its last {args.final_evals}"
-        f" evaluations; IQMs over the seeds landed ({'; '.join(landed)}). Command: `python -m benchmarks.targets"
-        f" {command}`."
+        f"The test grid's targets ({status}): {met} of {len(lines)} met. A run's score is the mean of its last"
+        f" {args.final_evals} evaluations; IQMs over the seeds landed ({'; '.join(landed)})."
+        f" Command: `python -m benchmarks.targets {command}`."
     )
     rows = [[line["target"], line["measured_text"], line["verdict"]] for line in lines]
     table = markdown_table(header, ["target", "measured", "verdict"], rows)
-    report = {"args": vars(args) | {"out": str(args.out), "docs_page": str(args.docs_page)}, "met": met, "lines": lines}
+    report = {"args": vars(args) | {"out": str(args.out), "docs_page": str(args.docs_page)}, "met": met,
+              "provisional": provisional, "lines": lines}
     publish(args.out, "targets", table, report, args.docs_page, args.docs_block)
     return report
 

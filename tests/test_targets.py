@@ -54,10 +54,11 @@ def test_each_target_is_met_or_missed_by_its_margin(tmp_path):
     assert lines["worst seed ≥ SAC+history's worst, `B-v0` (5.0)"]["met"]
     mdp = lines["`M-v0`: IQM ≥ SAC's (52.0)"]
     assert mdp["met"] and "P(EPR > SAC) = 1.00" in mdp["measured_text"]
-    assert report["met"] == 6 and len(lines) == 9
+    assert report["met"] == 6 and len(lines) == 9 and not report["provisional"]
     text = page.read_text()
     assert text.startswith("before\n") and text.endswith("after\n") and "old" not in text
-    assert "6 of 9 met" in text and "| `A-v0`: IQM ≥ 1.5x SAC+history's 22.0 (= 33.0) | 32.0, 1.45x | missed by 3 % |" in text
+    assert "(complete): 6 of 9 met" in text
+    assert "| `A-v0`: IQM ≥ 1.5x SAC+history's 22.0 (= 33.0) | 32.0, 1.45x | missed by 3 % |" in text
 
 
 def test_refusals(tmp_path):
@@ -71,3 +72,12 @@ def test_refusals(tmp_path):
     write_run(tmp_path / "long", "epr", 0, [0.0, 1.0], steps=400)
     with pytest.raises(ValueError, match="steps"):  # another protocol than the baselines'
         targets.main([*args, "--epr", str(tmp_path / "long" / "runs" / "*.json")])
+
+
+def test_a_grid_still_landing_is_provisional(tmp_path):
+    args = grids(tmp_path)
+    (tmp_path / "epr" / "runs" / "epr__B-v0__4.json").unlink()
+    report = targets.main(args)
+    assert report["provisional"]
+    text = (tmp_path / "out" / "targets.md").read_text()
+    assert "(provisional, 14 of 15 EPR runs landed)" in text and "B-v0 0, 1, 2, 3;" in text
