@@ -46,6 +46,11 @@ SAC_MDP = f"{RESULTS}/compare_mdp/runs/sac__*.json"
 SEQUENCE_BASELINES = ("SAC+GRU", "SAC+Transformer")
 
 
+def option_dest(label: str) -> str:
+    """The option (and ``argparse`` attribute) that names a baseline's runs: ``SAC+GRU`` -> ``gru``."""
+    return label.lower().replace("sac+", "")
+
+
 def verdict(measured: float, threshold: float, relative: bool) -> str:
     """
     "met", or how far ``measured`` falls short of ``threshold``: a share of it (``relative``; returns) or the
@@ -138,8 +143,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--epr", required=True, help="a glob of EPR's run files on the POMDP test envs")
     parser.add_argument("--epr-mdp", default=None, help="a glob of EPR's run files on the MDP env")
     for label, pattern in BASELINES.items():
-        option = "--" + label.lower().replace("sac+", "")
-        parser.add_argument(option, default=pattern, help=f"a glob of {label}'s run files (default: {pattern})")
+        help_text = f"a glob of {label}'s run files (default: {pattern})"
+        parser.add_argument("--" + option_dest(label), default=pattern, help=help_text)
     parser.add_argument("--sac", default=SAC_MDP, help=f"a glob of SAC's run files on the MDP env (default: {SAC_MDP})")
     parser.add_argument("--history-multiple", nargs="+", default=["HalfCheetahNoVel-v5=1.5", "Walker2dNoVel-v5=1"],
                         metavar="ENV=X", help="the POMDP envs, each with the multiple of SAC+history's IQM to reach")
@@ -177,7 +182,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     multiples = history_multiples(args.history_multiple)
     pomdp = {"EPR": load_row("EPR", args.epr)}
-    pomdp.update({label: load_row(label, getattr(args, label.lower().replace("sac+", ""))) for label in BASELINES})
+    pomdp.update({label: load_row(label, getattr(args, option_dest(label))) for label in BASELINES})
     check_shared_settings(pomdp)
     mdp = None
     if args.epr_mdp is not None:

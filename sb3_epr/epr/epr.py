@@ -123,7 +123,8 @@ class EPR(OffPolicyAlgorithm):
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     :param history_length: L, the number of observations in the window x_t (1: the MDP case)
     :param embedding_dim: d, the size of f(x, a) and g(o)
-    :param n_random_features: n, the number of random directions omega_i ~ N(0, I_d) of eq. 9
+    :param n_random_features: n, the number of random directions omega_i ~ N(0, s^2 I_d) of eq. 9 (s: the policy's
+        ``random_feature_scale``, the paper's 1)
     :param energy_lambda: lambda of the energy f^T (g + lambda f) (eq. 6, 18)
     :param normalization_coef: alpha, the weight of the normalisation term of eq. 18
     :param model_learning_rate: learning rate of f and g (the paper's "model lr")

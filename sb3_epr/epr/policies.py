@@ -6,7 +6,7 @@ The networks of the paper's terms live here (the losses on them in :mod:`sb3_epr
 - f(x_t, a_t) and its normalisation f~ = f / ||f||          -> :meth:`EPRPolicy.embed_history`
 - g(o_{t+1})                                                -> :meth:`EPRPolicy.embed_observation`
 - eq. 18, the energy-based contrastive loss                 -> :func:`sb3_epr.epr.losses.energy_contrastive_loss`
-- omega_i ~ N(0, I_d), i = 1..n                             -> ``EPRPolicy.random_directions``
+- omega_i ~ N(0, s^2 I_d), i = 1..n (the paper's s = 1)     -> ``EPRPolicy.random_directions``
 - eq. 9, phi(x, a)                                          -> :func:`random_features`
 - Q(x, a) = w1^T phi + w2^T sigma(W3^T phi), twin heads     -> :class:`RandomFeatureCritic`
 - the SAC tanh-Gaussian actor pi(a | x)                     -> ``EPRPolicy.actor`` (SB3's SAC ``Actor``)
@@ -57,7 +57,7 @@ def random_features(f_normalized: th.Tensor, random_directions: th.Tensor, energ
     bounded by ||omega_i|| + |lambda - 1/2| anyway.
 
     :param f_normalized: f~(x, a), ``(B, d)`` (or ``(B, K, d)``: an f per critic head)
-    :param random_directions: omega, ``(n, d)``, drawn once from N(0, I_d) and never trained
+    :param random_directions: omega, ``(n, d)``, drawn once from N(0, s^2 I_d) and never trained
     :param energy_lambda: lambda
     :return: phi, ``(B, n)`` (or ``(B, K, n)``)
     """
