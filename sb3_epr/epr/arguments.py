@@ -81,6 +81,7 @@ def check_arguments(**values: Any) -> None:  # noqa: C901
     check_ent_coef(values["ent_coef"], values["target_entropy"])
     check_diagnostics_interval(values["diagnostics_interval"])
     check_gradient_scale(values["critic_encoder_grad_scale"])
+    check_target_min_heads(values["target_min_heads"])
 
 def check_ent_coef(ent_coef: Any, target_entropy: Any) -> None:
     """``ent_coef``: ``"auto"``, ``"auto_<init>"`` with init > 0, or a finite number >= 0; ``target_entropy``:
@@ -120,3 +121,19 @@ def check_gradient_scale(value: Any) -> None:
     """``critic_encoder_grad_scale``: a number in (0, 1]."""
     if isinstance(value, bool) or not isinstance(value, int | float) or not 0.0 < float(value) <= 1.0:
         raise ValueError(f"critic_encoder_grad_scale must be a number in (0, 1], got {value!r}")
+
+
+def check_target_min_heads(value: Any, n_critics: int | None = None) -> None:
+    """``target_min_heads``: None, or an integer M >= 1 (at most the policy's ``n_critics`` once it is known)."""
+    if value is None:
+        return
+    is_int = isinstance(value, int | np.integer) and not isinstance(value, bool)
+    if not is_int or value < 1:
+        raise ValueError(
+            f"target_min_heads must be None (the minimum over every critic head) or an integer >= 1, got {value!r}"
+        )
+    if n_critics is not None and value > n_critics:
+        raise ValueError(
+            f"target_min_heads={value} is more than the policy's {n_critics} critic heads: give at most "
+            f"n_critics={n_critics}, or more heads with policy_kwargs=dict(n_critics=...)"
+        )

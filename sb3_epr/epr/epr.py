@@ -52,7 +52,12 @@ from sb3_epr.common.history import HistoryState, HistoryWindow
 from sb3_epr.common.update_steps import EagerSteps, UpdateSteps
 from sb3_epr.common.vec_env import watch_subproc_workers
 from sb3_epr.epr import diagnostics, offline
-from sb3_epr.epr.arguments import ALGORITHM_POLICY_ARGUMENTS, check_arguments, check_policy_kwargs
+from sb3_epr.epr.arguments import (
+    ALGORITHM_POLICY_ARGUMENTS,
+    check_arguments,
+    check_policy_kwargs,
+    check_target_min_heads,
+)
 from sb3_epr.epr.finite_guard import FiniteStateGuard
 from sb3_epr.epr.losses import energy_contrastive_loss, scale_gradient, soft_actor_loss, soft_q_loss, soft_td_target
 from sb3_epr.epr.model_files import check_epr_file
@@ -78,6 +83,7 @@ _ABSENT_ATTRIBUTE_VALUES: dict[str, Any] = {
     "diagnostics_interval": 500,
     "critic_encoder_grad_scale": PAPER_CRITIC_ENCODER_GRAD_SCALE,
     "default_policy_kwargs": {},
+    "target_min_heads": None,
 }
 
 # Attributes that older model files hold and that the model no longer reads (dropped when such a file loads)
@@ -161,6 +167,10 @@ class EPR(OffPolicyAlgorithm):
         that the TD loss sends into f (1, the default: the full joint gradient, as in the paper; the forward pass
         is unchanged). Eq. 18's gradient is not scaled. A smaller factor keeps f closer to its predictive
         objective; with an f per head, 0.1 and 0.3 scored below 1.0 on the tuning env (see the docs' tuning page)
+    :param target_min_heads: M, the number of target heads that the TD target's minimum runs over: None (default)
+        takes all of them (clipped double Q, min_j Q'_j); M < n_critics draws M of the heads at random, without
+        replacement, at each gradient step (REDQ's in-target minimisation), a less pessimistic target. The actor's
+        loss keeps the minimum over every head
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -224,6 +234,7 @@ class EPR(OffPolicyAlgorithm):
         compile_update: bool | dict[str, Any] = False,
         diagnostics_interval: int = 500,
         critic_encoder_grad_scale: float = PAPER_CRITIC_ENCODER_GRAD_SCALE,
+        target_min_heads: int | None = None,
     ):
         BonusSettings(  # checks every bonus argument before anything is built
             bonus_coef, bonus_ridge, bonus_refresh_interval, bonus_sigma_mode, bonus_decay, bonus_rebuild_samples,
@@ -237,7 +248,7 @@ class EPR(OffPolicyAlgorithm):
             energy_lambda=energy_lambda, learning_rate=learning_rate, model_learning_rate=model_learning_rate,
             ent_coef=ent_coef, target_entropy=target_entropy, train_freq=train_freq, gradient_steps=gradient_steps,
             learning_starts=learning_starts, diagnostics_interval=diagnostics_interval,
-            critic_encoder_grad_scale=critic_encoder_grad_scale,
+            critic_encoder_grad_scale=critic_encoder_grad_scale, target_min_heads=target_min_heads,
         )
         check_policy_kwargs(policy_kwargs)
         if compile_kwargs(compile_update) is not None and use_sde:
@@ -280,6 +291,7 @@ class EPR(OffPolicyAlgorithm):
         self.compile_update = compile_update
         self.diagnostics_interval = int(diagnostics_interval)
         self.critic_encoder_grad_scale = float(critic_encoder_grad_scale)
+        self.target_min_heads = None if target_min_heads is None else int(target_min_heads)
         self.default_policy_kwargs = dict(DEFAULT_POLICY_KWARGS)
         self._init_runtime_state()
         if _init_setup_model:
@@ -334,6 +346,7 @@ class EPR(OffPolicyAlgorithm):
         finally:
             self.policy_kwargs = user_policy_kwargs
         self._create_aliases()
+        check_target_min_heads(self.target_min_heads, self.critic.n_critics)
         # Sigma = lambda_b I until a ConfidenceBonusCallback builds it (or load() fills in the saved one)
         sigma = EllipticalBonus(self.n_random_features, self.bonus_ridge, device=self.device) if self.bonus_coef else None
         unsupported = None
@@ -676,7 +689,7 @@ class EPR(OffPolicyAlgorithm):
         """
         next_actions, next_log_prob = self.actor.action_log_prob(self.policy.actor_input(next_history))
         phi_next = self.policy.phi(next_history, next_actions, target=True)
-        next_q = self.critic_target(phi_next).min(dim=1, keepdim=True).values
+        next_q = self.target_minimum(self.critic_target(phi_next))
         rewards = data.rewards
         if mode != "none":
             bonus = self.bonus_state.elliptical_bonus
@@ -691,6 +704,19 @@ class EPR(OffPolicyAlgorithm):
             else:
                 next_q = next_q - beta * bonus(phi_next).reshape(-1, 1)
         return soft_td_target(rewards, data.dones, next_q, next_log_prob.reshape(-1, 1), ent_coef, self.gamma)
+
+    def target_minimum(self, next_q_heads: th.Tensor) -> th.Tensor:
+        """
+        The TD target's ``min_j Q'_j``, ``(B, 1)``: over every head, or with ``target_min_heads = M`` over M heads
+        drawn at random without replacement (one draw for the whole batch, at each call).
+
+        :param next_q_heads: Q'_j(phi'(x', a')) of every target head, ``(B, n_critics)``
+        """
+        n_heads = next_q_heads.shape[1]
+        if self.target_min_heads is not None and self.target_min_heads < n_heads:
+            heads = th.randperm(n_heads, device=next_q_heads.device)[: self.target_min_heads]
+            next_q_heads = next_q_heads.index_select(1, heads)
+        return next_q_heads.min(dim=1, keepdim=True).values
 
     def actor_loss(
         self,
