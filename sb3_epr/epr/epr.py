@@ -83,7 +83,6 @@ _ABSENT_ATTRIBUTE_VALUES: dict[str, Any] = {
     "diagnostics_interval": 500,
     "critic_encoder_grad_scale": PAPER_CRITIC_ENCODER_GRAD_SCALE,
     "default_policy_kwargs": {},
-    "target_min_heads": None,
 }
 
 # Attributes that older model files hold and that the model no longer reads (dropped when such a file loads)
