@@ -12,6 +12,10 @@ of their last ``--final-evals`` evaluations so far, read at each evaluation; run
 their evaluations' wall times), next to that row's own run time. The learning curves go to
 ``learning_curves.png``.
 
+A row may take several globs (``--row LABEL GLOB GLOB ...``), so that one configuration's seeds stored in two
+grids' folders (a third seed run by a later round, say) make one row; each glob must match a file, and no env and
+seed may appear twice.
+
 Example (the window study of ``docs/guide/pomdp_mujoco.md``)::
 
     python -m benchmarks.cross_grid \\
@@ -48,21 +52,27 @@ from benchmarks.protocol import (
 SHARED_SETTINGS = ("steps", "eval_freq", "eval_episodes")
 
 
-def load_row(label: str, pattern: str) -> list[RunResult]:
+def load_row(label: str, *patterns: str) -> list[RunResult]:
     """
-    The runs of one row: the run files (``<grid>/runs/*.json``) that ``pattern`` matches.
+    The runs of one row: the run files (``<grid>/runs/*.json``) that the globs ``patterns`` match. Several globs
+    make one row of several grids' runs, such as a configuration's seeds that two rounds ran into two folders.
 
     :param label: the row's name in the table
-    :param pattern: a glob of run files
+    :param patterns: one or more globs of run files; each must match at least one file
     """
-    paths = sorted(glob.glob(pattern))
-    if not paths:
-        raise ValueError(f"row {label!r}: no run file matches {pattern!r} (expected <grid>/runs/<key>.json files)")
+    if not patterns:
+        raise ValueError(f"row {label!r}: no glob given (expected a label and one or more globs of run files)")
+    paths: list[str] = []
+    for pattern in patterns:
+        matched = sorted(glob.glob(pattern))
+        if not matched:
+            raise ValueError(f"row {label!r}: no run file matches {pattern!r} (expected <grid>/runs/<key>.json files)")
+        paths.extend(matched)
     runs = [load_run(pathlib.Path(path)) for path in paths]
     seen: set[tuple[str, int]] = set()
     for run in runs:
         if (run.env, run.seed) in seen:
-            raise ValueError(f"row {label!r}: two runs of {run.env} with seed {run.seed} match {pattern!r}")
+            raise ValueError(f"row {label!r}: two runs of {run.env} with seed {run.seed} match {list(patterns)!r}")
         seen.add((run.env, run.seed))
     return runs
 
@@ -264,17 +274,21 @@ def time_markdown(summary: dict[str, Any], final_evals: int) -> str | None:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = arguments(__doc__, required=("out",), final_evals=FINAL_EVALS, reps=2000, docs_page=None, docs_block="cross_grid")
-    parser.add_argument("--row", nargs=2, action="append", required=True, metavar=("LABEL", "GLOB"),
-                        help="a row: its label and a glob of run files; the first row is compared to the others")
+    parser.add_argument("--row", nargs="+", action="append", required=True, metavar=("LABEL", "GLOB"),
+                        help="a row: its label and one or more globs of run files (several: one row from several"
+                             " grids); the first row is compared to the others")
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
-    labels = [label for label, _ in args.row]
+    for row in args.row:
+        if len(row) < 2:
+            raise ValueError(f"--row {shlex.join(row)}: a row needs a label and at least one glob of run files")
+    labels = [label for label, *_ in args.row]
     if len(set(labels)) != len(labels):
         raise ValueError(f"row labels must differ, got {labels}")
-    rows = {label: load_row(label, pattern) for label, pattern in args.row}
+    rows = {label: load_row(label, *patterns) for label, *patterns in args.row}
     summary = summarize(rows, args.final_evals, args.reps)
     command = shlex.join(argv if argv is not None else sys.argv[1:])  # quoted: it pastes back into a shell
     settings = summary["settings"]
@@ -290,7 +304,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         table = f"{table}\n\n{times}"
     panels = {e: {label: [run for run in runs if run.env == e] for label, runs in rows.items()} for e in summary["envs"]}
     plot_curves(panels, args.out / "learning_curves.png", reps=args.reps)
-    report = {"rows": dict(args.row), "final_evals": args.final_evals, "reps": args.reps, "summary": summary}
+    globs = {label: patterns for label, *patterns in args.row}
+    report = {"rows": globs, "final_evals": args.final_evals, "reps": args.reps, "summary": summary}
     publish(args.out, "cross_grid", table, report, args.docs_page, args.docs_block, (args.out / "learning_curves.png",))
     return report
 

@@ -52,6 +52,31 @@ def test_rows_from_two_grids(tmp_path):
     assert json.loads((tmp_path / "out" / "cross_grid.json").read_text())["summary"]["first"] == "EPR long"
 
 
+def test_row_from_several_globs(tmp_path):
+    """One row's seeds from two grids' folders: every matched run counts, and a glob that matches nothing refuses."""
+    for seed in range(2):
+        write_run(tmp_path / "first", "epr", seed, [0.0, 10.0 * (seed + 1)])  # scores 10, 20
+    write_run(tmp_path / "later", "epr", 2, [0.0, 60.0])  # score 60
+    for seed in range(3):
+        write_run(tmp_path / "base", "sac", seed, [0.0, 1.0])
+    report = cross_grid.main([
+        "--row", "EPR", str(tmp_path / "first" / "runs" / "*.json"), str(tmp_path / "later" / "runs" / "*.json"),
+        "--row", "SAC", str(tmp_path / "base" / "runs" / "*.json"),
+        "--final-evals", "1", "--reps", "100", "--out", str(tmp_path / "out"),
+    ])
+    epr = report["summary"]["per_env"]["A-v0"]["EPR"]
+    assert epr["seeds"] == [0, 1, 2] and epr["iqm"] == pytest.approx(30.0)  # fewer than four seeds: their mean
+    assert report["rows"]["EPR"] == [str(tmp_path / "first" / "runs" / "*.json"), str(tmp_path / "later" / "runs" / "*.json")]
+    with pytest.raises(ValueError, match="no run file matches"):
+        cross_grid.load_row("EPR", str(tmp_path / "first" / "runs" / "*.json"), str(tmp_path / "none" / "*.json"))
+    with pytest.raises(ValueError, match="two runs of A-v0 with seed 0"):  # the same folder twice
+        cross_grid.load_row("EPR", str(tmp_path / "first" / "runs" / "*.json"), str(tmp_path / "first" / "runs" / "*.json"))
+    with pytest.raises(ValueError, match="needs a label and at least one glob"):
+        cross_grid.main(["--row", "EPR", "--row", "SAC", str(tmp_path / "base" / "runs" / "*.json"),
+                         "--out", str(tmp_path / "out2")])
+    assert not (tmp_path / "out2").exists()
+
+
 def test_stored_grid_row_matches_compare_summary(tmp_path):
     """Read from a real stored grid, a row's IQM is the one benchmarks.compare wrote for that grid."""
     stored = json.loads((STORED / "compare.json").read_text())["summary"]["per_env"]["HalfCheetahNoVel-v5"]
