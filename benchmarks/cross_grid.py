@@ -61,7 +61,7 @@ def load_row(label: str, *patterns: str) -> list[RunResult]:
     :param patterns: one or more globs of run files; each must match at least one file
     """
     if not patterns:
-        raise ValueError(f"row {label!r}: no glob given (expected a label and one or more globs of run files)")
+        raise ValueError(f"row {label!r}: a row needs a label and at least one glob of run files")
     paths: list[str] = []
     for pattern in patterns:
         matched = sorted(glob.glob(pattern))
@@ -282,9 +282,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
-    for row in args.row:
-        if len(row) < 2:
-            raise ValueError(f"--row {shlex.join(row)}: a row needs a label and at least one glob of run files")
     labels = [label for label, *_ in args.row]
     if len(set(labels)) != len(labels):
         raise ValueError(f"row labels must differ, got {labels}")
