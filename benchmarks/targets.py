@@ -14,6 +14,11 @@ evaluations; an IQM is over the seeds that have landed. The targets:
 - on each POMDP env, EPR's worst seed ≥ SAC+history's worst seed;
 - on the MDP env (the runs of ``--epr-mdp`` and ``--sac``), EPR's IQM ≥ SAC's.
 
+Each baseline counts at the better of its settings: give its option more than once (``--history GLOB
+[GLOB ...] --history GLOB ...``), one occurrence per setting (such as rl-zoo3's and the shared settings of EPR's
+defaults), and on each env the setting with the higher IQM is the baseline there; the header names the setting
+chosen on each env. One occurrence of an option is one setting, whose globs may name several grids' runs.
+
 Each line says the threshold, the measured value, and "met" or by how much it is missed (a share of the threshold
 for returns, a difference for probabilities). While a grid is landing (fewer than ``--expected-seeds`` of EPR's
 runs on an env), the header says that the verdicts are provisional and names the seeds that have landed.
@@ -26,6 +31,7 @@ Example (the fourth tuning round's test grid on the docs' tuning page)::
 """
 
 import argparse
+import pathlib
 import shlex
 import sys
 from typing import Any
@@ -34,7 +40,7 @@ import numpy as np
 
 from benchmarks.compare import publish
 from benchmarks.cross_grid import check_shared_settings, load_row, row_scores
-from benchmarks.protocol import FINAL_EVALS, arguments, improvement_intervals, iqm, markdown_table
+from benchmarks.protocol import FINAL_EVALS, RunResult, arguments, improvement_intervals, iqm, markdown_table
 
 RESULTS = "benchmarks/results"
 BASELINES = {
@@ -138,14 +144,55 @@ def targets(
     return lines
 
 
+def setting_name(patterns: list[str]) -> str:
+    """A setting's name in the report: the grid folders (``<grid>/runs/*.json``) of its globs."""
+    grids = [pathlib.PurePath(pattern).parent.parent.name or pattern for pattern in patterns]
+    return " + ".join(dict.fromkeys(grids))
+
+
+def better_setting(
+    settings: dict[str, dict[str, dict[int, float]]],
+) -> tuple[dict[str, dict[int, float]], dict[str, str]]:
+    """
+    A baseline at the better of its settings: on each env, the runs of the setting with the higher IQM there (the
+    first setting given on a tie).
+
+    :param settings: setting name -> env -> seed -> score
+    :return: env -> seed -> score of the chosen setting, and env -> the chosen setting's name
+    """
+    chosen: dict[str, dict[int, float]] = {}
+    names: dict[str, str] = {}
+    for name, cells in settings.items():
+        for env_id, seeds in cells.items():
+            if env_id not in chosen or iqm(np.array(list(seeds.values()))) > iqm(np.array(list(chosen[env_id].values()))):
+                chosen[env_id], names[env_id] = seeds, name
+    return chosen, names
+
+
+def load_settings(label: str, occurrences: list[list[str]]) -> dict[str, list[RunResult]]:
+    """
+    The runs of each setting of a baseline, one per occurrence of its option, named by :func:`setting_name`.
+
+    :raises ValueError: when two occurrences have the same name (the settings must lie in different grid folders)
+    """
+    settings: dict[str, list[RunResult]] = {}
+    for patterns in occurrences:
+        name = setting_name(patterns)
+        if name in settings:
+            raise ValueError(f"{label}: two settings read the same grid folders ({name}); give each setting its own")
+        settings[name] = load_row(f"{label} ({name})", *patterns)
+    return settings
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = arguments(__doc__, required=("out",), final_evals=FINAL_EVALS, reps=2000, docs_page=None, docs_block="targets")
     parser.add_argument("--epr", required=True, help="a glob of EPR's run files on the POMDP test envs")
     parser.add_argument("--epr-mdp", default=None, help="a glob of EPR's run files on the MDP env")
     for label, pattern in BASELINES.items():
-        help_text = f"a glob of {label}'s run files (default: {pattern})"
-        parser.add_argument("--" + option_dest(label), default=pattern, help=help_text)
-    parser.add_argument("--sac", default=SAC_MDP, help=f"a glob of SAC's run files on the MDP env (default: {SAC_MDP})")
+        help_text = f"globs of {label}'s run files, one setting per occurrence (default: {pattern})"
+        parser.add_argument("--" + option_dest(label), nargs="+", action="append", metavar="GLOB", help=help_text)
+    parser.add_argument("--sac", nargs="+", action="append", metavar="GLOB",
+                        help=f"globs of SAC's run files on the MDP env, one setting per occurrence (default: {SAC_MDP})")
     parser.add_argument("--history-multiple", nargs="+", default=["HalfCheetahNoVel-v5=1.5", "Walker2dNoVel-v5=1"],
                         metavar="ENV=X", help="the POMDP envs, each with the multiple of SAC+history's IQM to reach")
     parser.add_argument("--sequence-env", default="HalfCheetahNoVel-v5",
@@ -153,7 +200,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--min-probability", type=float, default=0.6)
     parser.add_argument("--expected-seeds", type=int, default=5,
                         help="the seeds of a complete grid: with fewer landed on an env, the verdicts are provisional")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    for label, pattern in [*BASELINES.items(), ("SAC", SAC_MDP)]:
+        dest = "sac" if label == "SAC" else option_dest(label)
+        if getattr(args, dest) is None:
+            setattr(args, dest, [[pattern]])
+    return args
 
 
 def history_multiples(pairs: list[str]) -> dict[str, float]:
@@ -178,18 +230,38 @@ def seeds_text(label: str, cells: dict[str, dict[int, float]]) -> str:
     return f"{label}: " + "; ".join(f"{e} {', '.join(map(str, seeds))}" for e, seeds in sorted(cells.items()))
 
 
+def settings_text(chosen: dict[str, dict[str, str]], several: set[str]) -> str:
+    """
+    The header's sentence on the baselines given more than one setting (``several``): which one counts on each env
+    (empty when every baseline has one).
+    """
+    parts = [f"{label} {', '.join(f'{env_id}: {name}' for env_id, name in sorted(names.items()))}"
+             for label, names in chosen.items() if label in several]
+    return f" Each baseline at the better of its settings, by IQM on each env: {'; '.join(parts)}." if parts else ""
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     multiples = history_multiples(args.history_multiple)
     pomdp = {"EPR": load_row("EPR", args.epr)}
-    pomdp.update({label: load_row(label, getattr(args, option_dest(label))) for label in BASELINES})
-    check_shared_settings(pomdp)
-    mdp = None
+    settings = {label: load_settings(label, getattr(args, option_dest(label))) for label in BASELINES}
+    check_shared_settings(pomdp | {f"{label} ({name})": runs for label, by_name in settings.items()
+                                   for name, runs in by_name.items()})
+    scores = {"EPR": row_scores(pomdp["EPR"], args.final_evals)}
+    chosen: dict[str, dict[str, str]] = {}
+    for label, by_name in settings.items():
+        scores[label], chosen[label] = better_setting(
+            {name: row_scores(runs, args.final_evals) for name, runs in by_name.items()})
+    several = {label for label, by_name in settings.items() if len(by_name) > 1}
+    mdp_scores = None
     if args.epr_mdp is not None:
-        mdp = {"EPR": load_row("EPR (MDP)", args.epr_mdp), "SAC": load_row("SAC", args.sac)}
-        check_shared_settings(mdp)
-    scores = {label: row_scores(runs, args.final_evals) for label, runs in pomdp.items()}
-    mdp_scores = None if mdp is None else {label: row_scores(runs, args.final_evals) for label, runs in mdp.items()}
+        epr_mdp = load_row("EPR (MDP)", args.epr_mdp)
+        sac_settings = load_settings("SAC", args.sac)
+        check_shared_settings({"EPR": epr_mdp} | {f"SAC ({name})": runs for name, runs in sac_settings.items()})
+        sac, chosen["SAC"] = better_setting({name: row_scores(runs, args.final_evals)
+                                             for name, runs in sac_settings.items()})
+        mdp_scores = {"EPR": row_scores(epr_mdp, args.final_evals), "SAC": sac}
+        several |= {"SAC"} if len(sac_settings) > 1 else set()
     lines = targets(
         scores["EPR"], {label: scores[label] for label in BASELINES},
         None if mdp_scores is None else mdp_scores["EPR"], None if mdp_scores is None else mdp_scores["SAC"],
@@ -208,12 +280,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     header = (
         f"The test grid's targets ({status}): {met} of {len(lines)} met. A run's score is the mean of its last"
         f" {args.final_evals} evaluations; IQMs over the seeds landed ({'; '.join(landed)})."
-        f" Command: `python -m benchmarks.targets {command}`."
+        f"{settings_text(chosen, several)} Command: `python -m benchmarks.targets {command}`."
     )
     rows = [[line["target"], line["measured_text"], line["verdict"]] for line in lines]
     table = markdown_table(header, ["target", "measured", "verdict"], rows)
     report = {"args": vars(args) | {"out": str(args.out), "docs_page": str(args.docs_page)}, "met": met,
-              "provisional": provisional, "lines": lines}
+              "provisional": provisional, "lines": lines, "settings": chosen}
     publish(args.out, "targets", table, report, args.docs_page, args.docs_block)
     return report
 

@@ -81,3 +81,25 @@ def test_a_grid_still_landing_is_provisional(tmp_path):
     assert report["provisional"]
     text = (tmp_path / "out" / "targets.md").read_text()
     assert "(provisional, 14 of 15 EPR runs landed)" in text and "B-v0 0, 1, 2, 3;" in text
+
+
+def test_each_baseline_counts_at_the_better_of_its_settings(tmp_path):
+    args = grids(tmp_path)
+    # A second SAC+history setting: better than the first on A-v0 (IQM 32 against 22), worse on B-v0 (3 against 7)
+    write_grid(tmp_path, "history_utd2", "sac_history", "A-v0", five(30))
+    write_grid(tmp_path, "history_utd2", "sac_history", "B-v0", five(1))
+    write_grid(tmp_path, "sac_mdp_utd2", "sac", "M-v0", five(200))
+    second = ["--history", str(tmp_path / "history_utd2" / "runs" / "*.json"),
+              "--sac", str(tmp_path / "sac_mdp_utd2" / "runs" / "*.json")]  # fmt: skip
+    report = targets.main([*args, *second])
+    lines = {line["target"]: line for line in report["lines"]}
+    assert "`A-v0`: IQM ≥ 1.5x SAC+history's 32.0 (= 48.0)" in lines  # the better setting on A-v0
+    assert "`B-v0`: IQM ≥ 1x SAC+history's 7.0 (= 7.0)" in lines  # the first setting stays the better on B-v0
+    assert lines["worst seed ≥ SAC+history's worst, `A-v0` (30.0)"]["met"]
+    assert not lines["`M-v0`: IQM ≥ SAC's (202.0)"]["met"]
+    assert report["settings"]["SAC+history"] == {"A-v0": "history_utd2", "B-v0": "history"}
+    text = (tmp_path / "out" / "targets.md").read_text()
+    assert "SAC+history A-v0: history_utd2, B-v0: history; SAC M-v0: sac_mdp_utd2." in text
+    assert "SAC+GRU A-v0" not in text  # a baseline with one setting is not named
+    with pytest.raises(ValueError, match="two settings read the same grid folders"):
+        targets.main([*args, "--history", str(tmp_path / "history" / "runs" / "*.json")])
