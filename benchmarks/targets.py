@@ -21,7 +21,8 @@ chosen on each env. One occurrence of an option is one setting, whose globs may 
 
 Each line says the threshold, the measured value, and "met" or by how much it is missed (a share of the threshold
 for returns, a difference for probabilities). While a grid is landing (fewer than ``--expected-seeds`` of EPR's
-runs on an env), the header says that the verdicts are provisional and names the seeds that have landed.
+runs on an env, or fewer of a baseline's setting on an env that another of its settings has), the header says
+that the verdicts are provisional and names the seeds that have landed.
 
 Example (the fourth tuning round's test grid on the docs' tuning page)::
 
@@ -230,6 +231,21 @@ def seeds_text(label: str, cells: dict[str, dict[int, float]]) -> str:
     return f"{label}: " + "; ".join(f"{e} {', '.join(map(str, seeds))}" for e, seeds in sorted(cells.items()))
 
 
+def landing(label: str, settings: dict[str, dict[str, dict[int, float]]], expected_seeds: int) -> list[str]:
+    """
+    A baseline's settings that are still landing: fewer than ``expected_seeds`` seeds on an env that any of its
+    settings has, as ``"SAC+history (grid): A-v0 0, 1"`` (empty when every setting is complete).
+    """
+    envs = sorted({env_id for cells in settings.values() for env_id in cells})
+    incomplete = []
+    for name, cells in settings.items():
+        short = {env_id: cells.get(env_id, {}) for env_id in envs if len(cells.get(env_id, {})) < expected_seeds}
+        if short:
+            seeds = "; ".join(f"{env_id} {', '.join(map(str, seeds)) or 'none'}" for env_id, seeds in short.items())
+            incomplete.append(f"{label} ({name}): {seeds}")
+    return incomplete
+
+
 def settings_text(chosen: dict[str, dict[str, str]], several: set[str]) -> str:
     """
     The header's sentence on the baselines given more than one setting (``several``): which one counts on each env
@@ -249,17 +265,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                    for name, runs in by_name.items()})
     scores = {"EPR": row_scores(pomdp["EPR"], args.final_evals)}
     chosen: dict[str, dict[str, str]] = {}
+    baselines_landing: list[str] = []
     for label, by_name in settings.items():
-        scores[label], chosen[label] = better_setting(
-            {name: row_scores(runs, args.final_evals) for name, runs in by_name.items()})
+        setting_scores = {name: row_scores(runs, args.final_evals) for name, runs in by_name.items()}
+        scores[label], chosen[label] = better_setting(setting_scores)
+        baselines_landing += landing(label, setting_scores, args.expected_seeds)
     several = {label for label, by_name in settings.items() if len(by_name) > 1}
     mdp_scores = None
     if args.epr_mdp is not None:
         epr_mdp = load_row("EPR (MDP)", args.epr_mdp)
         sac_settings = load_settings("SAC", args.sac)
         check_shared_settings({"EPR": epr_mdp} | {f"SAC ({name})": runs for name, runs in sac_settings.items()})
-        sac, chosen["SAC"] = better_setting({name: row_scores(runs, args.final_evals)
-                                             for name, runs in sac_settings.items()})
+        sac_scores = {name: row_scores(runs, args.final_evals) for name, runs in sac_settings.items()}
+        sac, chosen["SAC"] = better_setting(sac_scores)
+        baselines_landing += landing("SAC", sac_scores, args.expected_seeds)
         mdp_scores = {"EPR": row_scores(epr_mdp, args.final_evals), "SAC": sac}
         several |= {"SAC"} if len(sac_settings) > 1 else set()
     lines = targets(
@@ -274,9 +293,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     met = sum(line["met"] for line in lines)
     counts = [len(cells) for grid in [scores["EPR"], *([] if mdp_scores is None else [mdp_scores["EPR"]])]
               for cells in grid.values()]
-    provisional = min(counts) < args.expected_seeds
+    epr_landing = min(counts) < args.expected_seeds
+    provisional = epr_landing or bool(baselines_landing)
     expected = args.expected_seeds * len(counts)
-    status = f"provisional, {sum(counts)} of {expected} EPR runs landed" if provisional else "complete"
+    reasons = [f"{sum(counts)} of {expected} EPR runs landed"] if epr_landing else []
+    if baselines_landing:
+        reasons.append(f"baselines still landing: {'; '.join(baselines_landing)}")
+    status = f"provisional, {'; '.join(reasons)}" if provisional else "complete"
     header = (
         f"The test grid's targets ({status}): {met} of {len(lines)} met. A run's score is the mean of its last"
         f" {args.final_evals} evaluations; IQMs over the seeds landed ({'; '.join(landed)})."

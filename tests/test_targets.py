@@ -103,3 +103,13 @@ def test_each_baseline_counts_at_the_better_of_its_settings(tmp_path):
     assert "SAC+GRU A-v0" not in text  # a baseline with one setting is not named
     with pytest.raises(ValueError, match="two settings read the same grid folders"):
         targets.main([*args, "--history", str(tmp_path / "history" / "runs" / "*.json")])
+
+
+def test_a_baseline_setting_still_landing_is_provisional(tmp_path):
+    args = grids(tmp_path)
+    write_grid(tmp_path, "history_utd2", "sac_history", "A-v0", [21.0, 22.0])  # two seeds, and none on B-v0
+    report = targets.main([*args, "--history", str(tmp_path / "history_utd2" / "runs" / "*.json")])
+    assert report["provisional"]
+    text = (tmp_path / "out" / "targets.md").read_text()
+    assert "(provisional, baselines still landing: SAC+history (history_utd2): A-v0 0, 1; B-v0 none)" in text
+    assert report["settings"]["SAC+history"] == {"A-v0": "history", "B-v0": "history"}  # IQM 21.5 < 22
