@@ -185,6 +185,25 @@ def load_settings(label: str, occurrences: list[list[str]]) -> dict[str, list[Ru
     return settings
 
 
+def setting_rows(label: str, settings: dict[str, list[RunResult]]) -> dict[str, list[RunResult]]:
+    """A baseline's settings as rows for :func:`~benchmarks.cross_grid.check_shared_settings`, ``"<label> (<name>)"``."""
+    return {f"{label} ({name})": runs for name, runs in settings.items()}
+
+
+def baseline_scores(
+    label: str, settings: dict[str, list[RunResult]], final_evals: int, expected_seeds: int
+) -> tuple[dict[str, dict[int, float]], dict[str, str], list[str]]:
+    """
+    A baseline's scores at the better of its settings (:func:`better_setting`), the setting chosen on each env, and
+    its settings still landing (:func:`landing`).
+
+    :param settings: setting name -> its runs (:func:`load_settings`)
+    """
+    scores = {name: row_scores(runs, final_evals) for name, runs in settings.items()}
+    chosen, names = better_setting(scores)
+    return chosen, names, landing(label, scores, expected_seeds)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = arguments(__doc__, required=("out",), final_evals=FINAL_EVALS, reps=2000, docs_page=None, docs_block="targets")
     parser.add_argument("--epr", required=True, help="a glob of EPR's run files on the POMDP test envs")
@@ -202,9 +221,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--expected-seeds", type=int, default=5,
                         help="the seeds of a complete grid: with fewer landed on an env, the verdicts are provisional")
     args = parser.parse_args(argv)
-    for label, pattern in [*BASELINES.items(), ("SAC", SAC_MDP)]:
-        dest = "sac" if label == "SAC" else option_dest(label)
-        if getattr(args, dest) is None:
+    for dest, pattern in [*((option_dest(label), pattern) for label, pattern in BASELINES.items()), ("sac", SAC_MDP)]:
+        if getattr(args, dest) is None:  # an appending option cannot take a default of its own
             setattr(args, dest, [[pattern]])
     return args
 
@@ -261,26 +279,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     multiples = history_multiples(args.history_multiple)
     pomdp = {"EPR": load_row("EPR", args.epr)}
     settings = {label: load_settings(label, getattr(args, option_dest(label))) for label in BASELINES}
-    check_shared_settings(pomdp | {f"{label} ({name})": runs for label, by_name in settings.items()
-                                   for name, runs in by_name.items()})
+    check_shared_settings(pomdp | {row: runs for label, by_name in settings.items()
+                                   for row, runs in setting_rows(label, by_name).items()})
     scores = {"EPR": row_scores(pomdp["EPR"], args.final_evals)}
     chosen: dict[str, dict[str, str]] = {}
     baselines_landing: list[str] = []
     for label, by_name in settings.items():
-        setting_scores = {name: row_scores(runs, args.final_evals) for name, runs in by_name.items()}
-        scores[label], chosen[label] = better_setting(setting_scores)
-        baselines_landing += landing(label, setting_scores, args.expected_seeds)
-    several = {label for label, by_name in settings.items() if len(by_name) > 1}
+        scores[label], chosen[label], still = baseline_scores(label, by_name, args.final_evals, args.expected_seeds)
+        baselines_landing += still
     mdp_scores = None
     if args.epr_mdp is not None:
         epr_mdp = load_row("EPR (MDP)", args.epr_mdp)
-        sac_settings = load_settings("SAC", args.sac)
-        check_shared_settings({"EPR": epr_mdp} | {f"SAC ({name})": runs for name, runs in sac_settings.items()})
-        sac_scores = {name: row_scores(runs, args.final_evals) for name, runs in sac_settings.items()}
-        sac, chosen["SAC"] = better_setting(sac_scores)
-        baselines_landing += landing("SAC", sac_scores, args.expected_seeds)
+        settings["SAC"] = load_settings("SAC", args.sac)
+        check_shared_settings({"EPR": epr_mdp} | setting_rows("SAC", settings["SAC"]))
+        sac, chosen["SAC"], still = baseline_scores("SAC", settings["SAC"], args.final_evals, args.expected_seeds)
+        baselines_landing += still
         mdp_scores = {"EPR": row_scores(epr_mdp, args.final_evals), "SAC": sac}
-        several |= {"SAC"} if len(sac_settings) > 1 else set()
+    several = {label for label, by_name in settings.items() if len(by_name) > 1}
     lines = targets(
         scores["EPR"], {label: scores[label] for label in BASELINES},
         None if mdp_scores is None else mdp_scores["EPR"], None if mdp_scores is None else mdp_scores["SAC"],
