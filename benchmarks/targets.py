@@ -221,7 +221,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--expected-seeds", type=int, default=5,
                         help="the seeds of a complete grid: with fewer landed on an env, the verdicts are provisional")
     args = parser.parse_args(argv)
-    for dest, pattern in [*((option_dest(label), pattern) for label, pattern in BASELINES.items()), ("sac", SAC_MDP)]:
+    defaults = {option_dest(label): pattern for label, pattern in BASELINES.items()} | {"sac": SAC_MDP}
+    for dest, pattern in defaults.items():
         if getattr(args, dest) is None:  # an appending option cannot take a default of its own
             setattr(args, dest, [[pattern]])
     return args
