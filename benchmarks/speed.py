@@ -245,18 +245,20 @@ def _compile_sac_networks(sac: SAC) -> SAC:
 
 def whole_loop(device: str, rounds: int, steps: int, with_sac_compiled: bool) -> dict[str, Any]:
     """
-    Env steps/s of ``learn()`` at each algorithm's defaults on Pendulum-v1 (one update per step), after the
-    warm-up (and the compile), interleaved round by round. EPR runs with the paper's critic (``epr_*``), with its
-    default critic, three heads with an f each (``epr_three_heads_*``), and with twin heads with an f each
-    (``epr_per_head_twin_compiled``).
+    Env steps/s of ``learn()`` at each algorithm's defaults on Pendulum-v1, after the warm-up (and the compile),
+    interleaved round by round, every model at one update per env step (SAC's default; EPR's default of two
+    updates per env step costs about twice the update time, so EPR runs here with ``gradient_steps=1``). EPR runs
+    with the paper's critic (``epr_*``), with its default critic, three heads with an f each
+    (``epr_three_heads_*``), and with twin heads with an f each (``epr_per_head_twin_compiled``).
     """
+    one: dict[str, Any] = dict(seed=0, device=device, gradient_steps=1)
     models: dict[str, OffPolicyAlgorithm] = {
-        "epr_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True, **paper_critic()),
-        "epr_eager": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, **paper_critic()),
-        "epr_three_heads_compiled": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True),
-        "epr_three_heads_eager": EPR("MlpPolicy", "Pendulum-v1", seed=0, device=device),
+        "epr_compiled": EPR("MlpPolicy", "Pendulum-v1", compile_update=True, **one, **paper_critic()),
+        "epr_eager": EPR("MlpPolicy", "Pendulum-v1", **one, **paper_critic()),
+        "epr_three_heads_compiled": EPR("MlpPolicy", "Pendulum-v1", compile_update=True, **one),
+        "epr_three_heads_eager": EPR("MlpPolicy", "Pendulum-v1", **one),
         "epr_per_head_twin_compiled": EPR(
-            "MlpPolicy", "Pendulum-v1", seed=0, device=device, compile_update=True, policy_kwargs=dict(n_critics=2)
+            "MlpPolicy", "Pendulum-v1", compile_update=True, policy_kwargs=dict(n_critics=2), **one
         ),
         "sac_eager": SAC("MlpPolicy", "Pendulum-v1", seed=0, device=device),
     }

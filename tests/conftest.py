@@ -4,9 +4,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 
-# Small sizes for every EPR built in the tests: a few hundred steps run in seconds on 2 cores
+# Small sizes for every EPR built in the tests: a few hundred steps run in seconds on 2 cores. One gradient step per
+# env step (EPR's default is two) halves the tests' updates; test_training_options checks the default's two
 SMALL = dict(
     learning_starts=50,
+    gradient_steps=1,
     batch_size=32,
     embedding_dim=8,
     n_random_features=16,

@@ -7,7 +7,7 @@ from sb3_epr import EPR
 from sb3_epr.epr.losses import energy_contrastive_loss
 from sb3_epr.epr.policies import RandomFeatureCritic, random_features
 
-SMALL = dict(learning_starts=32, batch_size=16, embedding_dim=8, n_random_features=16)
+SMALL = dict(learning_starts=32, gradient_steps=1, batch_size=16, embedding_dim=8, n_random_features=16)
 ARCH = dict(net_arch=dict(pi=[16], f=[16], g=[16], qf=[8]))
 
 

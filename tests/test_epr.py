@@ -49,8 +49,8 @@ def test_train_freq(small_kwargs, train_freq):
 
 
 def test_gradient_steps_minus_one(small_kwargs):
-    small_kwargs["learning_starts"] = 0
-    model = EPR("MlpPolicy", "Pendulum-v1", train_freq=5, gradient_steps=-1, seed=0, **small_kwargs)
+    small_kwargs.update(learning_starts=0, gradient_steps=-1)
+    model = EPR("MlpPolicy", "Pendulum-v1", train_freq=5, seed=0, **small_kwargs)
     model.learn(100)
     assert model.num_updates == 100
 

@@ -7,7 +7,7 @@ from torch import nn
 from sb3_epr import EPR
 from sb3_epr.epr.policies import RandomFeatureCritic
 
-SMALL = dict(learning_starts=32, batch_size=16, embedding_dim=8, n_random_features=16)
+SMALL = dict(learning_starts=32, gradient_steps=1, batch_size=16, embedding_dim=8, n_random_features=16)
 ARCH = dict(net_arch=dict(pi=[16], f=[16, 16], g=[16], qf=[8]))
 
 

@@ -1,5 +1,9 @@
 """Training options that change the update schedule, and a small learning-threshold test (SB3's test_identity)."""
 
+import inspect
+
+import gymnasium as gym
+
 import numpy as np
 import torch as th
 from stable_baselines3.common.envs import IdentityEnvBox
@@ -7,7 +11,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_epr import EPR
 
-TINY = dict(learning_starts=32, batch_size=16, embedding_dim=8, n_random_features=16,
+TINY = dict(learning_starts=32, gradient_steps=1, batch_size=16, embedding_dim=8, n_random_features=16,
             policy_kwargs=dict(net_arch=dict(pi=[16], f=[16], g=[16], qf=[8])))
 
 
@@ -31,10 +35,10 @@ def test_target_update_interval_holds_the_target_heads() -> None:
         return all(th.equal(a, b) for a, b in pairs)
 
     schedule = dict(tau=1.0, train_freq=4, gradient_steps=4)
-    every = EPR("MlpPolicy", "Pendulum-v1", seed=0, target_update_interval=1, **schedule, **TINY)
+    every = EPR("MlpPolicy", "Pendulum-v1", seed=0, target_update_interval=1, **{**TINY, **schedule})
     every.learn(32 + 8)
     assert every._n_updates == 8 and heads_equal(every)  # tau = 1: the targets are the heads after each update
-    held = EPR("MlpPolicy", "Pendulum-v1", seed=0, target_update_interval=2, **schedule, **TINY)
+    held = EPR("MlpPolicy", "Pendulum-v1", seed=0, target_update_interval=2, **{**TINY, **schedule})
     held.learn(32 + 8)
     assert held._n_updates == 8 and not heads_equal(held)  # copied after steps 0 and 2 of a call, not after 3
 
@@ -55,6 +59,30 @@ def test_learns_the_identity_box() -> None:
     model.learn(2500)
     mean, _ = evaluate_policy(model, IdentityEnvBox(eps=0.5, ep_length=10), n_eval_episodes=20)
     assert mean >= 9.0, mean  # 10 is every step right; a random policy gets about 2.5
+
+
+def test_two_gradient_steps_per_env_step_by_default_and_saved_models_keep_their_own(small_kwargs, tmp_path):
+    """EPR's default takes two updates per env step; a model saved with another number keeps it, and its actions."""
+    assert inspect.signature(EPR.__init__).parameters["gradient_steps"].default == 2
+    sizes = {key: value for key, value in small_kwargs.items() if key != "gradient_steps"}  # the default's ratio
+    obs = np.random.RandomState(0).randn(4, 3).astype(np.float32)
+    updates, actions = {}, {}
+    for name, extra in (("default", {}), ("one_step", {"gradient_steps": 1})):
+        model = EPR("MlpPolicy", "Pendulum-v1", seed=0, **extra, **sizes)
+        model.learn(sizes["learning_starts"] + 10)
+        assert model.gradient_steps == (1 if extra else 2)
+        updates[name] = model.num_updates
+        actions[name] = model.predict(obs, deterministic=True)[0]
+        model.save(tmp_path / name)
+        model.save_replay_buffer(tmp_path / f"{name}_buffer")
+    assert updates["default"] == 2 * updates["one_step"] > 0
+    for name, gradient_steps in (("default", 2), ("one_step", 1)):
+        loaded = EPR.load(tmp_path / name, env=gym.make("Pendulum-v1"))
+        loaded.load_replay_buffer(tmp_path / f"{name}_buffer")
+        assert loaded.gradient_steps == gradient_steps
+        np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], actions[name])
+        loaded.learn(5, reset_num_timesteps=False)  # training goes on at the file's own ratio
+        assert loaded.num_updates == updates[name] + 5 * gradient_steps
 
 
 def test_each_model_keeps_the_policy_defaults_it_was_built_with(small_kwargs, tmp_path, monkeypatch):

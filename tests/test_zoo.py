@@ -51,10 +51,14 @@ def test_configs_cover_every_env_and_build(path):
         assert set(entry) - ZOO_KEYS <= constructor, (env_id, set(entry) - ZOO_KEYS - constructor)
         pomdp = "NoVel" in env_id or "-pomdp" in env_id
         assert entry.get("history_length", 1) == (4 if pomdp else 1), env_id
-        if path == CPU_CONFIG:  # EPR's defaults: "per-head f" without the bonus (stated), the paper's with it
-            bonus = entry.get("bonus_coef", 0.0) != 0.0
+        bonus = entry.get("bonus_coef", 0.0) != 0.0
+        if path == CPU_CONFIG:  # EPR's defaults, "three heads, two steps", without the bonus; the paper's with it
             assert entry.get("critic_encoder_grad_scale") == (None if bonus else 1.0), env_id
             assert "encoder_per_head" not in entry.get("policy_kwargs", ""), env_id  # the policy default applies
+            assert entry["gradient_steps"] == (1 if bonus else 2), env_id
+            assert entry.get("train_freq", 1) == 1, env_id  # so that gradient_steps is the updates per env step
+        else:  # the paper's settings: one update per env step, as SAC
+            assert entry["gradient_steps"] == 1, env_id
         expected_policy = "CnnPolicy" if env_id.endswith("Image-v4") or env_id.endswith("Image-v3") else None
         if "Pixels" in env_id:
             assert entry["policy"] == (expected_policy or "MultiInputPolicy"), env_id

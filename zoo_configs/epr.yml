@@ -9,15 +9,19 @@
 # POMDP ids (NoVel, -pomdp) use a history window of L = 4. Discrete-action ids (CartPoleNoVel-v1, ...) are left
 # out: EPR is for Box actions.
 # Bonus: the elliptical bonus coefficient is the paper's (Table 5): 5.0 for DM Control, 0 (EPR's default) elsewhere.
-# Configuration "three heads" (EPR's defaults without the bonus, chosen on the tuning envs: see the docs' tuning
-# page): three critic heads, each with its own f (EPR's policy defaults n_critics=3, encoder_per_head=True), and the
-# TD gradient into f in full (critic_encoder_grad_scale = 1.0). With the bonus (the DM Control entries) the critic
-# is the paper's: twin heads on one f, the full TD gradient. The settings that the baselines share (learning_starts, window, batch, update
-# ratio, widths) are those of SAC's entries in the benchmarks.
+# Configuration "three heads, two steps" (EPR's defaults without the bonus, chosen on the tuning envs: see the docs'
+# tuning page): three critic heads, each with its own f (EPR's policy defaults n_critics=3, encoder_per_head=True),
+# the TD gradient into f in full (critic_encoder_grad_scale = 1.0), and two gradient steps per env step
+# (gradient_steps: 2, the constructor's default). With the bonus (the DM Control entries) the critic is the
+# paper's, twin heads on one f with the full TD gradient, and one gradient step per env step: these entries were
+# not tuned. The other settings that the baselines share (learning_starts, window, batch, widths) are those of
+# SAC's entries in the benchmarks; the benchmarks run each baseline both at its rl-zoo3 update ratio (one step)
+# and at two steps.
 
 # --- classic control --------------------------------------------------------------------------------------------
 Pendulum-v1: &classic
   critic_encoder_grad_scale: 1.0
+  gradient_steps: 2
   n_timesteps: 20000
   policy: 'MlpPolicy'
   learning_starts: 1000
@@ -43,6 +47,7 @@ LunarLanderContinuousNoVel-v3:
 # --- MuJoCo v5 (MDP: Table 1) and their masked-velocity POMDPs (<Name>NoVel-v5: Table 3) ------------------------
 HalfCheetah-v5: &mujoco
   critic_encoder_grad_scale: 1.0
+  gradient_steps: 2
   n_timesteps: !!float 2e5
   policy: 'MlpPolicy'
   learning_starts: 10000
@@ -83,6 +88,7 @@ DMC-cheetah-run-v0: &dmc
   n_timesteps: !!float 2e5
   policy: 'MlpPolicy'
   bonus_coef: 5.0
+  gradient_steps: 1
   learning_starts: 10000
   buffer_size: 200000
   batch_size: 256
@@ -107,6 +113,7 @@ DMC-humanoid-run-pomdp-v0: *dmc_pomdp
 # --- image-based goal reaching (Fig. 1): Box uint8 (3, 84, 84) -> CnnPolicy, Dict image + goal -> MultiInputPolicy --
 FetchReachPixelsImage-v4: &pixels
   critic_encoder_grad_scale: 1.0
+  gradient_steps: 2
   n_timesteps: !!float 1e5
   policy: 'CnnPolicy'
   learning_starts: 1000

@@ -11,6 +11,7 @@
 # Not in Table 5, so these are this package's choices: n_random_features 1024 (the critic's input width),
 # embedding_dim 256, learning_starts 10000, a history window of L = 4 for the POMDPs, 200K env steps (the
 # paper's MuJoCo budget, section 5.1; it does not state the DM Control budget).
+# One gradient step per env step (gradient_steps: 1): Table 5 does not state EPR's update ratio, and one is SAC's.
 # The critic is the paper's (twin heads sharing f, the full TD gradient into f), not the tuned "three heads"
 # configuration of epr.yml: for that one at these sizes, drop encoder_per_head=False and n_critics=2 (both take the
 # full TD gradient).
@@ -28,6 +29,7 @@ Pendulum-v1: &paper_mujoco
   batch_size: 256
   buffer_size: 1000000
   learning_starts: 10000
+  gradient_steps: 1
   embedding_dim: 256
   n_random_features: 1024
   # the paper's critic: the heads share f, and the TD gradient reaches f in full (EPR's CPU defaults differ)

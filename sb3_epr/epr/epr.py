@@ -67,11 +67,12 @@ from sb3_epr.epr.usage_checks import OnceWarnings, check_observations
 
 SelfEPR = TypeVar("SelfEPR", bound="EPR")
 
-# EPR's tuned configuration, "three heads" (chosen on the tuning envs: see the tuning page): three critic heads, each
-# with its own f, policy defaults given under the user's policy_kwargs, and the full TD gradient into f. They apply
-# without the elliptical bonus (bonus_coef = 0), where they were tuned; with it the critic is the paper's (twin
-# heads on one f, on whose phi Sigma is built). Each model saves the policy defaults it was built with
-# (``default_policy_kwargs``) and its gradient scale, so that a saved model keeps them when these change.
+# EPR's tuned configuration, "three heads, two steps" (chosen on the tuning envs: see the tuning page): three critic
+# heads, each with its own f, policy defaults given under the user's policy_kwargs, the full TD gradient into f, and
+# two gradient steps per env step (the constructor's gradient_steps=2). The critic defaults apply without the
+# elliptical bonus (bonus_coef = 0), where they were tuned; with it the critic is the paper's (twin heads on one f,
+# on whose phi Sigma is built). Each model saves the policy defaults it was built with (``default_policy_kwargs``),
+# its gradient scale and its gradient_steps, so that a saved model keeps them when these change.
 DEFAULT_POLICY_KWARGS: dict[str, Any] = {"encoder_per_head": True, "n_critics": 3}
 PAPER_CRITIC_ENCODER_GRAD_SCALE = 1.0  # the paper's joint training: the full TD gradient into f
 # The paper's critic as policy_kwargs: twin heads on one shared f (the policy's own defaults, named so that they
@@ -106,7 +107,9 @@ class EPR(OffPolicyAlgorithm):
     :param gamma: the discount factor
     :param train_freq: Update the model every ``train_freq`` steps, or a tuple of frequency and unit like
         ``(5, "step")`` or ``(2, "episode")``
-    :param gradient_steps: How many gradient steps to do after each rollout (-1: as many as env steps collected)
+    :param gradient_steps: How many gradient steps to do after each rollout (-1: as many as env steps collected).
+        2, the default, is two updates of Algorithm 1's steps 4-7 per env step (with ``train_freq=1``), chosen on the
+        tuning envs; SAC's default is 1
     :param action_noise: the action noise type (None by default)
     :param replay_buffer_class: a :class:`HistoryReplayBuffer` subclass (None selects it, or its Dict variant)
     :param replay_buffer_kwargs: Keyword arguments to pass to the replay buffer on creation
@@ -194,7 +197,7 @@ class EPR(OffPolicyAlgorithm):
         tau: float = 0.005,
         gamma: float = 0.99,
         train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
+        gradient_steps: int = 2,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
