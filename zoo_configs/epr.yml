@@ -15,8 +15,8 @@
 # (gradient_steps: 2, the constructor's default). With the bonus (the DM Control entries) the critic is the
 # paper's, twin heads on one f with the full TD gradient, and one gradient step per env step: these entries were
 # not tuned. The other settings that the baselines share (learning_starts, window, batch, widths) are those of
-# SAC's entries in the benchmarks; the benchmarks run each baseline both at its rl-zoo3 update ratio (one step)
-# and at two steps.
+# SAC's entries in the benchmarks. Those entries keep rl-zoo3's one gradient step per env step; the test grid ran
+# each baseline both ways (benchmarks.compare --params gradient_steps:2 for two steps).
 
 # --- classic control --------------------------------------------------------------------------------------------
 Pendulum-v1: &classic
