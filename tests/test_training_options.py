@@ -3,7 +3,6 @@
 import inspect
 
 import gymnasium as gym
-
 import numpy as np
 import torch as th
 from stable_baselines3.common.envs import IdentityEnvBox

@@ -74,6 +74,7 @@ SelfEPR = TypeVar("SelfEPR", bound="EPR")
 # on whose phi Sigma is built). Each model saves the policy defaults it was built with (``default_policy_kwargs``),
 # its gradient scale and its gradient_steps, so that a saved model keeps them when these change.
 DEFAULT_POLICY_KWARGS: dict[str, Any] = {"encoder_per_head": True, "n_critics": 3}
+DEFAULT_GRADIENT_STEPS = 2  # the configuration's updates per env step (with train_freq=1); SAC's default is 1
 PAPER_CRITIC_ENCODER_GRAD_SCALE = 1.0  # the paper's joint training: the full TD gradient into f
 # The paper's critic as policy_kwargs: twin heads on one shared f (the policy's own defaults, named so that they
 # win over DEFAULT_POLICY_KWARGS)
@@ -197,7 +198,7 @@ class EPR(OffPolicyAlgorithm):
         tau: float = 0.005,
         gamma: float = 0.99,
         train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 2,
+        gradient_steps: int = DEFAULT_GRADIENT_STEPS,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
