@@ -69,7 +69,7 @@ SelfEPR = TypeVar("SelfEPR", bound="EPR")
 
 # EPR's tuned configuration, "three heads, two steps" (chosen on the tuning envs: see the tuning page): three critic
 # heads, each with its own f, policy defaults given under the user's policy_kwargs, the full TD gradient into f, and
-# two gradient steps per env step (the constructor's gradient_steps=2). The critic defaults apply without the
+# two gradient steps per env step (DEFAULT_GRADIENT_STEPS, the constructor's default). The critic defaults apply without the
 # elliptical bonus (bonus_coef = 0), where they were tuned; with it the critic is the paper's (twin heads on one f,
 # on whose phi Sigma is built). Each model saves the policy defaults it was built with (``default_policy_kwargs``),
 # its gradient scale and its gradient_steps, so that a saved model keeps them when these change.
